@@ -1,0 +1,145 @@
+"""The Gaussian belief filter with dense missing masks (paper Eqs. b̃_t, b_t, F_t; App. A.2).
+
+Belief b_t = N(μ_t, Σ_t). With the sub-permutation matrix H_t that keeps the observed
+components, the update is
+
+    F_t = Σ̃_t Hᵀ [H (Σ̃_t + Σε) Hᵀ]⁻¹ H,   μ_t = μ̃_t + F_t (x_t − μ̃_t),   Σ_t = Σ̃_t − F_t Σ̃_t.
+
+H changes size with the number of observed components, so it never appears here. With
+M = diag(w) the dense equivalent keeps every shape at D:
+
+    S = M (Σ̃ + Σε) M + (I − M)      (block-diagonal: the observed block, and I elsewhere)
+    [H (Σ̃ + Σε) Hᵀ]⁻¹  ↔  M S⁻¹ M,   so  F = Σ̃ M S⁻¹ M.
+
+S is solved through its Cholesky factor (never ``inv``); the covariance is formed in
+Joseph form, Σ = (I − F) Σ̃ (I − F)ᵀ + F Σε Fᵀ, which equals Σ̃ − F Σ̃ and stays symmetric
+positive semi-definite in float32. A relative jitter of ~10 ulp of the observed block's
+scale is added to the observed diagonal only, so missing dimensions stay exactly untouched.
+
+Every function works on one belief and one observation; ``lax.scan`` lifts the filter over
+time and ``vmap`` over environments. The filter knows nothing of networks: the predict
+step is a function passed in.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import cho_solve, solve_triangular
+
+
+class Belief(NamedTuple):
+    """A Gaussian belief N(mean, cov); mean [D], cov [D, D]."""
+
+    mean: jax.Array
+    cov: jax.Array
+
+
+PredictFn = Callable[[jax.Array, jax.Array], Belief]  # (μ_t [D], a_t [A]) -> b̃_{t+1}
+
+
+def symmetrize(matrix: jax.Array) -> jax.Array:
+    return 0.5 * (matrix + matrix.T)
+
+
+def _observed_system(cov: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """S = M cov M + (I − M) + jitter·M, and the float mask m (1 = observed)."""
+    m = mask.astype(cov.dtype)
+    observed = cov * (m[:, None] * m[None, :])
+    diag = jnp.diagonal(observed)
+    scale = jnp.sum(diag) / jnp.maximum(jnp.sum(m), 1.0)
+    eps = jnp.finfo(cov.dtype).eps
+    jitter = 10.0 * eps * scale + jnp.sqrt(jnp.finfo(cov.dtype).tiny)
+    system = observed + jnp.diag((1.0 - m) + jitter * m)
+    return system, m
+
+
+def kalman_update(
+    mean: jax.Array, cov: jax.Array, obs: jax.Array, mask: jax.Array, noise_cov: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Conditions N(mean, cov) on the observed part of ``obs``.
+
+    Args:
+      mean: μ̃ [D]; cov: Σ̃ [D, D] (the intermediate belief).
+      obs: x [D], any value in missing slots (ignored).
+      mask: w [D], 1/True = observed.
+      noise_cov: Σε [D, D].
+    Returns:
+      (μ, Σ) with μ = μ̃ + F (x − μ̃), Σ = Σ̃ − F Σ̃, F = Σ̃ Hᵀ [H (Σ̃ + Σε) Hᵀ]⁻¹ H.
+      Nothing missing and Σε = 0 gives μ = x, Σ = 0; everything missing gives μ̃, Σ̃.
+    """
+    system, m = _observed_system(cov + noise_cov, mask)
+    chol = jnp.linalg.cholesky(system)
+    innovation = m * (obs - mean)
+    # F = Σ̃ M S⁻¹ M; S⁻¹ M Σ̃ is one Cholesky solve with D right-hand sides.
+    gain = (m[:, None] * cho_solve((chol, True), m[:, None] * cov)).T
+    new_mean = mean + gain @ innovation
+    residual = jnp.eye(mean.shape[-1], dtype=cov.dtype) - gain
+    new_cov = residual @ cov @ residual.T + gain @ noise_cov @ gain.T
+    return new_mean, symmetrize(new_cov)
+
+
+def masked_log_likelihood(obs: jax.Array, mask: jax.Array, mean: jax.Array, cov: jax.Array) -> jax.Array:
+    """log N(H x | H mean, H cov Hᵀ): the density of the observed part only.
+
+    ``cov`` already includes the observation noise. Missing dimensions contribute exactly
+    nothing (their block of S is the identity with a zero residual); with nothing observed
+    the result is 0.
+    """
+    system, m = _observed_system(cov, mask)
+    chol = jnp.linalg.cholesky(system)
+    residual = m * (obs - mean)
+    whitened = solve_triangular(chol, residual, lower=True)
+    log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)) * m)
+    num_observed = jnp.sum(m)
+    return -0.5 * (whitened @ whitened + log_det + num_observed * jnp.log(2.0 * jnp.pi))
+
+
+def filter_step(
+    predict_fn: PredictFn,
+    initial: Belief,
+    previous: Belief,
+    obs: jax.Array,
+    mask: jax.Array,
+    prev_action: jax.Array,
+    is_first: jax.Array,
+    noise_cov: jax.Array,
+) -> tuple[Belief, Belief, jax.Array]:
+    """One filter step: predict b̃_t from b_{t−1}, score x_t, update to b_t.
+
+    b̃_t = N(f^μ(μ_{t−1}, a_{t−1}), f^Σ(μ_{t−1}, a_{t−1})), or the initial belief b̃_1 at
+    an episode's first step (``is_first``). Returns (b_t, b̃_t, log p(H x_t | b̃_t, Σε)).
+    """
+    predicted = predict_fn(previous.mean, prev_action)
+    prior = jax.tree.map(lambda a, b: jnp.where(is_first, a, b), initial, predicted)
+    log_lik = masked_log_likelihood(obs, mask, prior.mean, prior.cov + noise_cov)
+    posterior = Belief(*kalman_update(prior.mean, prior.cov, obs, mask, noise_cov))
+    return posterior, prior, log_lik
+
+
+def filter_sequence(
+    predict_fn: PredictFn,
+    initial: Belief,
+    start: Belief,
+    obs: jax.Array,
+    mask: jax.Array,
+    prev_actions: jax.Array,
+    is_first: jax.Array,
+    noise_cov: jax.Array,
+) -> tuple[Belief, tuple[Belief, Belief, jax.Array]]:
+    """Runs ``filter_step`` over a sequence with ``lax.scan``.
+
+    Args are time-major: obs, mask [T, D]; prev_actions [T, A] (a_{t−1}, any value at an
+    episode start); is_first [T]. ``start`` is the belief before the first step (ignored
+    if is_first[0]). Returns the last belief and (posteriors, priors, log-likelihoods)
+    stacked over T.
+    """
+
+    def step(belief, inputs):
+        x, w, a, first = inputs
+        posterior, prior, log_lik = filter_step(predict_fn, initial, belief, x, w, a, first, noise_cov)
+        return posterior, (posterior, prior, log_lik)
+
+    return jax.lax.scan(step, start, (obs, mask, prev_actions, is_first))

@@ -1,0 +1,320 @@
+"""The run configuration: one frozen dataclass, presets, ``key=value`` parsing, validation.
+
+Every hyperparameter of a run lives in :class:`Config`. Sizes are static Python ints (they
+fix array shapes); the corruption knobs η and σ are also passed to the jitted ``train_fn``
+as array leaves, so ``jax.vmap`` over them trains several settings in one program.
+
+Validation happens here, on the host, before anything is traced or compiled: a bad key or
+value raises :class:`ConfigError` whose message names the key, the value and what is
+allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+ENV_NAMES = (
+    "ant",
+    "halfcheetah",
+    "hopper",
+    "walker2d",
+    "swimmer",
+    "reacher",
+    "inverted_pendulum",
+    "inverted_double_pendulum",
+    "humanoid",
+)
+METHOD_NAMES = ("bi", "ppo", "zero")
+MECHANISMS = ("mcar", "mar")
+BELIEF_FEATURES = ("mean", "diag", "cholesky")
+BACKENDS = ("auto", "mjx", "generalized", "positional", "spring")
+PRESETS = ("auto", "cpu", "paper", "gpu")
+
+
+class ConfigError(ValueError):
+    """A configuration key or value that is not allowed; the message says what is."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """All settings of one training run (the defaults are the ``cpu`` preset).
+
+    Environment
+      env: task name, one of ``ENV_NAMES``.
+      backend: Brax physics backend; ``auto`` = ``mjx``, except ``generalized`` for swimmer.
+      episode_length: steps before an episode is truncated.
+      action_repeat: physics steps per agent step.
+    Corruption (paper §"Generative Model"): x = (s + ε) ⊙ w, √Σε = σ·0.01·I
+      mechanism: ``mcar`` (w_i ~ Bernoulli(1-η)) or ``mar`` (the paper's mechanism).
+      eta: missing ratio η ∈ [0, 1). sigma: noise factor σ ≥ 0.
+    Method
+      method: ``bi`` (BI-PPO), ``ppo`` (oracle on clean observations), ``zero``
+        (PPO on the zero-filled corrupted observation).
+      belief_features: how the belief enters policy and value: ``mean`` (μ only),
+        ``diag`` (μ and the standard deviations √diag Σ), ``cholesky`` (μ and the
+        lower-triangular Cholesky factor of Σ).
+      min_std: floor on the diagonal of the transition network's Cholesky factor G,
+        in normalized units, so that f^Σ stays positive definite.
+    Networks (paper: two hidden layers of 64 sharing the first layer)
+      hidden_size, share_first_layer, init_log_std (policy's initial log std).
+    PPO and the joint objective J = −L_policy + λv·L_value − λp·L_model
+      learning_rate, adam_eps, max_grad_norm, gamma, gae_lambda, clip_eps,
+      entropy_coef, value_coef (λv), model_coef (λp), reward_scaling.
+      normalize_observations: running mean/std over *observed* entries only.
+    Sizes (per seed)
+      total_steps: env steps per seed (rounded down to whole updates, at least one).
+      num_envs: parallel environments. unroll_length: steps per env per update.
+      seq_len: length of the sequences the update re-runs (belief re-filtering, and
+        later recurrent methods); divides unroll_length.
+      num_minibatches: minibatches per epoch, over the num_envs·unroll_length/seq_len
+        sequences. update_epochs: passes over the batch per update.
+    Run
+      seed, num_seeds (seeds trained at once with vmap), log_every (updates between
+      progress lines), out_dir (run folders go here), preset (where defaults came from).
+    """
+
+    env: str = "inverted_pendulum"
+    backend: str = "auto"
+    episode_length: int = 200
+    action_repeat: int = 1
+
+    mechanism: str = "mcar"
+    eta: float = 0.1
+    sigma: float = 1.0
+
+    method: str = "bi"
+    belief_features: str = "diag"
+    min_std: float = 1e-3
+
+    hidden_size: int = 64
+    share_first_layer: bool = True
+    init_log_std: float = -0.5
+
+    learning_rate: float = 3e-4
+    adam_eps: float = 1e-5
+    max_grad_norm: float = 0.5
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    entropy_coef: float = 0.0
+    value_coef: float = 1.0
+    model_coef: float = 1.0
+    reward_scaling: float = 1.0
+    normalize_observations: bool = True
+
+    total_steps: int = 100_000
+    num_envs: int = 32
+    unroll_length: int = 64
+    seq_len: int = 32
+    num_minibatches: int = 4
+    update_epochs: int = 4
+
+    seed: int = 0
+    num_seeds: int = 1
+    log_every: int = 5
+    out_dir: str = "runs"
+    preset: str = "cpu"
+
+    # ---- derived sizes -------------------------------------------------------------
+    @property
+    def steps_per_update(self) -> int:
+        """Env steps collected per update and per seed."""
+        return self.num_envs * self.unroll_length * self.action_repeat
+
+    @property
+    def num_updates(self) -> int:
+        return max(1, self.total_steps // self.steps_per_update)
+
+    @property
+    def num_sequences(self) -> int:
+        return self.num_envs * (self.unroll_length // self.seq_len)
+
+    @property
+    def resolved_backend(self) -> str:
+        if self.backend != "auto":
+            return self.backend
+        return "generalized" if self.env == "swimmer" else "mjx"
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+# Preset overrides on top of the dataclass defaults (which are the `cpu` preset).
+_PRESET_VALUES: dict[str, dict[str, Any]] = {
+    "cpu": {},
+    # The paper (OpenAI Baselines ppo2 on MuJoCo): 2048 steps per update, 32 minibatches
+    # of 64 steps, 10 epochs, lr 3e-4, eps 1e-5, γ 0.99, λ 0.95, clip 0.2, no entropy
+    # bonus, λv = λp = 1, gradient norm clipped at 0.5, 2M steps, 1000-step episodes.
+    "paper": dict(
+        episode_length=1000,
+        mechanism="mar",
+        eta=0.3,
+        total_steps=2_000_000,
+        num_envs=8,
+        unroll_length=256,
+        seq_len=64,
+        num_minibatches=32,
+        update_epochs=10,
+        log_every=20,
+    ),
+    # The GPU default: Brax's published Ant sample layout (4096 envs, 327,680 env steps
+    # per update in 32 minibatches of 10,240 steps, 4 epochs), with reward scaling and
+    # an entropy bonus as in Brax's Ant settings.
+    "gpu": dict(
+        episode_length=1000,
+        total_steps=50_000_000,
+        num_envs=4096,
+        unroll_length=80,
+        seq_len=80,
+        num_minibatches=32,
+        update_epochs=4,
+        reward_scaling=10.0,
+        entropy_coef=1e-2,
+        log_every=5,
+    ),
+}
+
+
+def _field_types() -> dict[str, type]:
+    return {f.name: f.type for f in dataclasses.fields(Config)}
+
+
+def _parse_value(key: str, text: str, kind: str) -> Any:
+    if kind == "bool":
+        lowered = text.lower()
+        if lowered in ("1", "true", "yes", "on"):
+            return True
+        if lowered in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{key}={text!r}: expected a boolean (true/false)")
+    if kind == "int":
+        try:
+            value = float(text)  # accept 2e6 and 2_000_000
+        except ValueError:
+            raise ConfigError(f"{key}={text!r}: expected an integer") from None
+        if not value.is_integer():
+            raise ConfigError(f"{key}={text!r}: expected an integer")
+        return int(value)
+    if kind == "float":
+        try:
+            return float(text)
+        except ValueError:
+            raise ConfigError(f"{key}={text!r}: expected a number") from None
+    return text
+
+
+def _resolve_preset(name: str) -> str:
+    if name != "auto":
+        return name
+    import jax  # imported lazily: parsing must not need a backend otherwise
+
+    return "gpu" if jax.default_backend() == "gpu" else "cpu"
+
+
+def make_config(overrides: dict[str, Any] | None = None) -> Config:
+    """Builds and validates a Config from a preset and explicit overrides.
+
+    ``overrides`` may hold strings (from the command line) or typed values. The preset
+    (``preset=`` key, default ``cpu``) is applied first, then the other overrides.
+    """
+    overrides = dict(overrides or {})
+    types = _field_types()
+    unknown = sorted(set(overrides) - set(types))
+    if unknown:
+        raise ConfigError(
+            f"unknown config key(s) {', '.join(unknown)}; allowed keys: {', '.join(types)}"
+        )
+    typed: dict[str, Any] = {}
+    for key, value in overrides.items():
+        kind = types[key] if isinstance(types[key], str) else types[key].__name__
+        typed[key] = _parse_value(key, value, kind) if isinstance(value, str) else value
+    preset = typed.pop("preset", "cpu")
+    if preset not in PRESETS:
+        raise ConfigError(f"preset={preset!r} is unknown; allowed: {', '.join(PRESETS)}")
+    preset = _resolve_preset(preset)
+    values = {**_PRESET_VALUES[preset], **typed, "preset": preset}
+    config = Config(**values)
+    validate(config)
+    return config
+
+
+def parse_overrides(args: list[str]) -> dict[str, str]:
+    """Parses ``key=value`` command-line words into a dict (later words win)."""
+    out: dict[str, str] = {}
+    for word in args:
+        key, sep, value = word.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"argument {word!r} is not of the form key=value")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _choice(key: str, value: Any, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ConfigError(f"{key}={value!r} is unknown; allowed: {', '.join(allowed)}")
+
+
+def validate(config: Config) -> None:
+    """Raises ConfigError naming the first bad key; checks sizes divide."""
+    c = config
+    _choice("env", c.env, ENV_NAMES)
+    _choice("method", c.method, METHOD_NAMES)
+    _choice("mechanism", c.mechanism, MECHANISMS)
+    _choice("belief_features", c.belief_features, BELIEF_FEATURES)
+    _choice("backend", c.backend, BACKENDS)
+    if c.env == "swimmer" and c.resolved_backend == "mjx":
+        raise ConfigError("backend='mjx' has no swimmer in Brax; use backend=generalized")
+    if not (0.0 <= c.eta < 1.0) or math.isnan(c.eta):
+        raise ConfigError(f"eta={c.eta}: the missing ratio must lie in [0, 1)")
+    if not c.sigma >= 0.0:
+        raise ConfigError(f"sigma={c.sigma}: the noise factor must be >= 0")
+    for key in (
+        "episode_length",
+        "action_repeat",
+        "hidden_size",
+        "total_steps",
+        "num_envs",
+        "unroll_length",
+        "seq_len",
+        "num_minibatches",
+        "update_epochs",
+        "num_seeds",
+        "log_every",
+    ):
+        value = getattr(c, key)
+        if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+            raise ConfigError(f"{key}={value!r}: must be a positive integer")
+    for key in ("learning_rate", "adam_eps", "max_grad_norm", "reward_scaling", "min_std"):
+        value = getattr(c, key)
+        if not value > 0:
+            raise ConfigError(f"{key}={value}: must be > 0")
+    for key in ("gamma", "gae_lambda"):
+        value = getattr(c, key)
+        if not 0.0 <= value <= 1.0:
+            raise ConfigError(f"{key}={value}: must lie in [0, 1]")
+    for key in ("clip_eps", "entropy_coef", "value_coef", "model_coef"):
+        value = getattr(c, key)
+        if not value >= 0:
+            raise ConfigError(f"{key}={value}: must be >= 0")
+    if c.seed < 0:
+        raise ConfigError(f"seed={c.seed}: must be >= 0")
+    if c.unroll_length % c.seq_len:
+        raise ConfigError(
+            f"seq_len={c.seq_len} does not divide unroll_length={c.unroll_length}; "
+            "choose a seq_len that divides it"
+        )
+    if c.num_sequences % c.num_minibatches:
+        raise ConfigError(
+            f"num_minibatches={c.num_minibatches} does not divide the "
+            f"{c.num_sequences} sequences per update (num_envs·unroll_length/seq_len = "
+            f"{c.num_envs}·{c.unroll_length}/{c.seq_len}); change num_envs, "
+            "unroll_length, seq_len or num_minibatches"
+        )
+    if not c.out_dir:
+        raise ConfigError("out_dir='' : give a folder for run outputs")

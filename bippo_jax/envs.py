@@ -1,0 +1,72 @@
+"""Brax environments by the paper's task names, vmapped, with episode limits and auto-reset.
+
+The latent state s_t of the paper is the clean Brax observation (Ant: D = 27). Every task
+runs on the ``mjx`` backend unless asked otherwise; ``swimmer`` exists only on Brax's
+``generalized`` backend.
+"""
+
+from __future__ import annotations
+
+import functools
+import types
+
+import jax.numpy as jnp
+from brax import envs as brax_envs
+from brax.envs.base import Env
+
+# Our names -> Brax registry names (identical today; kept explicit so a Brax rename
+# breaks here, with a clear message, not deep in a trace).
+BRAX_NAMES = {
+    "ant": "ant",
+    "halfcheetah": "halfcheetah",
+    "hopper": "hopper",
+    "walker2d": "walker2d",
+    "swimmer": "swimmer",
+    "reacher": "reacher",
+    "inverted_pendulum": "inverted_pendulum",
+    "inverted_double_pendulum": "inverted_double_pendulum",
+    "humanoid": "humanoid",
+}
+
+
+def _patch_brax_fluid() -> None:
+    """brax 0.14.2's fluid model (used by swimmer) calls ``jnp.clip(a_min=...)``.
+
+    jax >= 0.10 removed the ``a_min``/``a_max`` spellings; give that one module a numpy
+    namespace whose ``clip`` accepts both, leaving the global ``jax.numpy`` untouched.
+    """
+    from brax import fluid
+
+    if getattr(fluid.jp, "_bippo_compat", False):
+        return
+
+    def clip(x, a_min=None, a_max=None, *, min=None, max=None):  # noqa: A002
+        return jnp.clip(x, a_min if min is None else min, a_max if max is None else max)
+
+    compat = types.SimpleNamespace(**{k: getattr(jnp, k) for k in dir(jnp) if not k[:2] == "__"})
+    compat.clip = clip
+    compat._bippo_compat = True
+    fluid.jp = compat
+
+
+def default_backend(name: str) -> str:
+    return "generalized" if name == "swimmer" else "mjx"
+
+
+@functools.lru_cache(maxsize=None)
+def make_env(name: str, backend: str = "auto", episode_length: int = 1000, action_repeat: int = 1) -> Env:
+    """Returns the Brax task ``name``, wrapped for training.
+
+    The wrapped env is batched: ``reset(keys[B])`` and ``step(state[B], action[B, A])``
+    (Brax's VmapWrapper), truncates episodes after ``episode_length`` agent steps with
+    ``state.info['truncation'] = 1`` (EpisodeWrapper), and auto-resets finished episodes
+    so that the returned observation of a done step is the next episode's first one.
+    Cached, so tests and benchmarks share one instance (and its compiled functions).
+    """
+    if name not in BRAX_NAMES:
+        raise ValueError(f"unknown env {name!r}; allowed: {', '.join(BRAX_NAMES)}")
+    backend = default_backend(name) if backend == "auto" else backend
+    if backend == "generalized":
+        _patch_brax_fluid()
+    env = brax_envs.get_environment(BRAX_NAMES[name], backend=backend)
+    return brax_envs.training.wrap(env, episode_length=episode_length, action_repeat=action_repeat)

@@ -1,0 +1,75 @@
+"""Pure loss functions: GAE, the PPO clipped surrogate, the value loss, the joint objective.
+
+Each returns plain arrays; hyperparameters are arguments (bind them with functools.partial).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def gae(
+    rewards: jax.Array,
+    values: jax.Array,
+    bootstrap_value: jax.Array,
+    terminations: jax.Array,
+    truncations: jax.Array,
+    gamma: float,
+    gae_lambda: float,
+) -> tuple[jax.Array, jax.Array]:
+    """Generalized advantage estimation over a time-major segment ([T, ...]).
+
+    δ_t = r_t + γ (1 − term_t) V_{t+1} − V_t and Â_t = δ_t + γλ (1 − done_t) Â_{t+1}.
+    A truncated step (time limit) has no valid successor value in an auto-resetting env,
+    so, as in Brax, its δ is zeroed and the recursion restarts there.
+    Returns (advantages, value targets Â + V).
+    """
+    next_values = jnp.concatenate([values[1:], bootstrap_value[None]], axis=0)
+    not_truncated = 1.0 - truncations
+    not_terminated = 1.0 - terminations
+    deltas = (rewards + gamma * not_terminated * next_values - values) * not_truncated
+    continues = gamma * gae_lambda * not_terminated * not_truncated
+
+    def backward(acc, inputs):
+        delta, cont = inputs
+        acc = delta + cont * acc
+        return acc, acc
+
+    _, advantages = jax.lax.scan(backward, jnp.zeros_like(bootstrap_value), (deltas, continues), reverse=True)
+    return advantages, advantages + values
+
+
+def normalize_advantages(advantages: jax.Array) -> jax.Array:
+    return (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+
+
+def clipped_surrogate(log_prob: jax.Array, old_log_prob: jax.Array, advantages: jax.Array, clip_eps: float):
+    """L^policy = E[min(ρ Â, clip(ρ, 1 − ε, 1 + ε) Â)], ρ = π_θ(a|·) / π_θold(a|·).
+
+    Returns (L^policy, approximate KL E[ρ − 1 − log ρ], fraction of clipped ratios).
+    """
+    log_ratio = log_prob - old_log_prob
+    ratio = jnp.exp(log_ratio)
+    surrogate = jnp.minimum(ratio * advantages, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantages)
+    approx_kl = jnp.mean(ratio - 1.0 - log_ratio)
+    clip_fraction = jnp.mean(jnp.abs(ratio - 1.0) > clip_eps)
+    return surrogate.mean(), approx_kl, clip_fraction
+
+
+def value_loss(values: jax.Array, targets: jax.Array) -> jax.Array:
+    """L^value = ½ E[(V − V_target)²]."""
+    return 0.5 * jnp.mean((values - targets) ** 2)
+
+
+def joint_objective(
+    policy_objective: jax.Array,
+    value_term: jax.Array,
+    model_log_lik: jax.Array,
+    entropy: jax.Array,
+    value_coef: float,
+    model_coef: float,
+    entropy_coef: float,
+) -> jax.Array:
+    """J = −L^policy + λv L^value − λp L̂^model − c_H H[π] (minimized)."""
+    return -policy_objective + value_coef * value_term - model_coef * model_log_lik - entropy_coef * entropy

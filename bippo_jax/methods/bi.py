@@ -1,0 +1,115 @@
+"""BI-PPO's imputer: a Gaussian belief over s_t filtered through a learned transition model.
+
+Per step (paper Eqs. b̃_t, b_t and Algorithm 1), in normalized coordinates:
+
+    b̃_t = N(f^μ(μ_{t−1}, a_{t−1}), f^Σ(μ_{t−1}, a_{t−1}))   (b̃_1, learned, at an episode start)
+    b_t  = kalman_update(b̃_t, x_t, w_t, Σε)
+    π(b_t) = π(μ_t, Σ_t)
+
+and its loss term is the model's local approximation (paper L̂^model_ψ'):
+
+    −log N(H x_t | H f^μ(μ'_{t−1}, a_{t−1}), H (f^Σ(μ'_{t−1}, a_{t−1}) + Σε) Hᵀ),
+
+with μ'_{t−1} the previous belief under a stop-gradient (the parameters ψ' of the filter
+pass are held fixed); at an episode start the term scores x_1 under b̃_1 + Σε. The belief
+handed to the policy is also stop-gradiented: the model is trained by its likelihood only,
+and the shared first layer by all three terms.
+
+The update re-filters each stored sequence with the current model (Algorithm 1, line 14)
+from the belief stored at the sequence's start, because the trainer re-runs ``step``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bippo_jax import normalization
+from bippo_jax.belief import Belief, filter_step
+from bippo_jax.methods.base import Imputation, StepInput
+from bippo_jax.networks import InitialBelief, Torso, TransitionHead
+
+
+def belief_feature_dim(kind: str, obs_dim: int) -> int:
+    return {"mean": 0, "diag": obs_dim, "cholesky": obs_dim * (obs_dim + 1) // 2}[kind]
+
+
+def uncertainty_features(kind: str, cov: jax.Array) -> jax.Array:
+    """How Σ_t enters the policy: nothing, √diag Σ, or the entries of chol(Σ)."""
+    if kind == "mean":
+        return jnp.zeros((0,), cov.dtype)
+    if kind == "diag":
+        return jnp.sqrt(jnp.maximum(jnp.diagonal(cov), 0.0))
+    if kind == "cholesky":
+        dim = cov.shape[-1]
+        jitter = 1e-6 * jnp.eye(dim, dtype=cov.dtype)
+        rows, cols = np.tril_indices(dim)
+        return jnp.linalg.cholesky(cov + jitter)[rows, cols]
+    raise ValueError(f"unknown belief_features {kind!r}; allowed: mean, diag, cholesky")
+
+
+@dataclasses.dataclass(frozen=True)
+class BeliefImputer:
+    hidden: int = 64
+    min_std: float = 1e-3
+    belief_features: str = "diag"
+    share_first_layer: bool = True
+    name: str = "bi"
+    observes_clean: bool = False
+
+    def _modules(self, obs_dim: int):
+        return (
+            TransitionHead(obs_dim=obs_dim, hidden=self.hidden, min_std=self.min_std),
+            InitialBelief(obs_dim=obs_dim),
+            Torso(self.hidden),
+        )
+
+    def init(self, key, obs_dim, action_dim):
+        transition, initial, torso = self._modules(obs_dim)
+        k_transition, k_initial, k_torso = jax.random.split(key, 3)
+        feature = jnp.zeros((self.hidden,))
+        params = {
+            "transition": transition.init(k_transition, feature, jnp.zeros((obs_dim,)), jnp.zeros((action_dim,))),
+            "initial": initial.init(k_initial),
+        }
+        if not self.share_first_layer:
+            params["torso"] = torso.init(k_torso, jnp.zeros((obs_dim,)))
+        return params
+
+    def initial_state(self, params, obs_dim, action_dim):
+        return Belief(mean=jnp.zeros((obs_dim,)), cov=jnp.eye(obs_dim))
+
+    def step(self, params, state: Belief, inp: StepInput, noise_var, first_layer):
+        obs_dim = inp.obs.shape[-1]
+        transition, initial_module, torso = self._modules(obs_dim)
+        if not self.share_first_layer:
+            first_layer = lambda s: torso.apply(params["torso"], s)  # noqa: E731
+
+        def predict(mean, action):
+            next_mean, chol = transition.apply(params["transition"], first_layer(mean), mean, action)
+            return Belief(next_mean, chol @ chol.T)
+
+        init_mean, init_chol = initial_module.apply(params["initial"])
+        initial = Belief(init_mean, init_chol @ init_chol.T)
+        previous = jax.lax.stop_gradient(state)
+        posterior, _prior, log_lik = filter_step(
+            predict, initial, previous, inp.obs, inp.mask, inp.prev_action, inp.is_first, jnp.diag(noise_var)
+        )
+        shown = jax.lax.stop_gradient(posterior)
+        imputation = Imputation(
+            state=shown.mean,
+            extra=uncertainty_features(self.belief_features, shown.cov),
+            imputed=shown.mean,
+            loss=-log_lik,
+        )
+        return posterior, imputation
+
+    def renormalize(self, state: Belief, old, new):
+        """z' = (m_old + s_old z − m_new) / s_new and Σ' = r Σ rᵀ with r = s_old / s_new."""
+        old_std, new_std = normalization.std(old), normalization.std(new)
+        ratio = old_std / new_std
+        mean = (old.mean + old_std * state.mean - new.mean) / new_std
+        return Belief(mean=mean, cov=state.cov * ratio[:, None] * ratio[None, :])

@@ -1,0 +1,159 @@
+"""Flax networks: the actor-critic and the transition network (paper §"Learning Transition Model").
+
+All networks have two hidden layers of ``hidden`` units (tanh) and, as in the paper, share
+their first layer: it reads the (imputed or believed) state, and each head's second layer
+reads that shared feature together with its own extra input — the belief's uncertainty
+features for the policy and value, the action for the transition network. So the
+transition network is f(μ_t, a_t) exactly, and the policy is π(μ_t, Σ_t).
+
+Networks know shapes, not tasks. Everything works on one unbatched input.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _dense(features: int, scale: float, name: str | None = None) -> nn.Dense:
+    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(scale), name=name)
+
+
+class Torso(nn.Module):
+    """First hidden layer: tanh(W s + b)."""
+
+    hidden: int
+
+    @nn.compact
+    def __call__(self, state: jax.Array) -> jax.Array:
+        return jnp.tanh(_dense(self.hidden, np.sqrt(2.0))(state))
+
+
+class Head(nn.Module):
+    """Second hidden layer on [shared feature, extra input], then a linear output."""
+
+    hidden: int
+    out: int
+    out_scale: float
+
+    @nn.compact
+    def __call__(self, feature: jax.Array, extra: jax.Array) -> jax.Array:
+        h = jnp.tanh(_dense(self.hidden, np.sqrt(2.0))(jnp.concatenate([feature, extra], -1)))
+        return _dense(self.out, self.out_scale)(h)
+
+
+def lower_triangular_indices(dim: int) -> np.ndarray:
+    """Gather indices that place a vector of dim(dim+1)/2 entries into a lower triangle.
+
+    Entry [i, j] (j ≤ i) reads vector index k; entries above the diagonal read index
+    dim(dim+1)/2, which callers pad with a zero.
+    """
+    rows, cols = np.tril_indices(dim)
+    index = np.full((dim, dim), len(rows), dtype=np.int32)
+    index[rows, cols] = np.arange(len(rows))
+    return index
+
+
+def fill_lower_triangular(vector: jax.Array, dim: int) -> jax.Array:
+    padded = jnp.concatenate([vector, jnp.zeros((1,), vector.dtype)])
+    return padded[lower_triangular_indices(dim)]
+
+
+def cholesky_from_raw(raw: jax.Array, dim: int, min_std: float) -> jax.Array:
+    """Lower-triangular G with diagonal softplus(raw_ii) + min_std > 0 (so G Gᵀ ≻ 0)."""
+    lower = fill_lower_triangular(raw, dim)
+    diag = jax.nn.softplus(jnp.diagonal(lower)) + min_std
+    return lower - jnp.diag(jnp.diagonal(lower)) + jnp.diag(diag)
+
+
+class ActorCritic(nn.Module):
+    """Gaussian policy π(a | s, extra) = N(loc, diag(exp(log_std))²) and value V(s, extra).
+
+    ``share_first_layer``: one Torso feeds both heads (the paper); otherwise each head has
+    its own. The log standard deviation is a state-independent parameter (as in PPO's
+    reference implementation).
+    """
+
+    action_dim: int
+    hidden: int = 64
+    share_first_layer: bool = True
+    init_log_std: float = -0.5
+
+    def setup(self):
+        self.torso = Torso(self.hidden)
+        if not self.share_first_layer:
+            self.value_torso = Torso(self.hidden)
+        self.policy_head = Head(self.hidden, self.action_dim, 0.01)
+        self.value_head = Head(self.hidden, 1, 1.0)
+        self.log_std = self.param(
+            "log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,)
+        )
+
+    def __call__(self, state: jax.Array, extra: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """Returns (loc [A], log_std [A], value [])."""
+        feature = self.torso(state)
+        value_feature = feature if self.share_first_layer else self.value_torso(state)
+        loc = self.policy_head(feature, extra)
+        value = self.value_head(value_feature, extra)[..., 0]
+        return loc, self.log_std, value
+
+    def first_layer(self, state: jax.Array) -> jax.Array:
+        """The shared first-layer feature (used by a transition network that shares it)."""
+        return self.torso(state)
+
+
+class TransitionHead(nn.Module):
+    """Second layer and output of the transition network, in normalized coordinates.
+
+    From the first-layer feature h(μ) and the action: the next mean μ + Δ and the
+    lower-triangular factor G of f^Σ = G Gᵀ (a linear output layer, positive diagonal
+    with a floor ``min_std``).
+    """
+
+    obs_dim: int
+    hidden: int = 64
+    min_std: float = 1e-3
+
+    @nn.compact
+    def __call__(self, feature: jax.Array, mean: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+        num_tril = self.obs_dim * (self.obs_dim + 1) // 2
+        out = Head(self.hidden, self.obs_dim + num_tril, 0.01)(feature, action)
+        delta, raw = out[: self.obs_dim], out[self.obs_dim :]
+        return mean + delta, cholesky_from_raw(raw, self.obs_dim, self.min_std)
+
+
+class InitialBelief(nn.Module):
+    """The learned initial intermediate belief b̃_1 = N(μ̃_1, L Lᵀ) (normalized units)."""
+
+    obs_dim: int
+
+    @nn.compact
+    def __call__(self) -> tuple[jax.Array, jax.Array]:
+        mean = self.param("mean", nn.initializers.zeros, (self.obs_dim,))
+        # softplus(0.5413) = 1: the initial prior is N(0, I), the normalizer's own guess.
+        num_tril = self.obs_dim * (self.obs_dim + 1) // 2
+        diag_index = np.diagonal(lower_triangular_indices(self.obs_dim))
+        raw_init = np.zeros((num_tril,), np.float32)
+        raw_init[diag_index] = 0.5413
+        raw = self.param("chol", lambda _key, shape: jnp.asarray(raw_init), (num_tril,))
+        return mean, cholesky_from_raw(raw, self.obs_dim, 0.0)
+
+
+def count_params(params) -> int:
+    return int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
+
+
+__all__: Sequence[str] = (
+    "ActorCritic",
+    "TransitionHead",
+    "InitialBelief",
+    "Torso",
+    "Head",
+    "cholesky_from_raw",
+    "fill_lower_triangular",
+    "count_params",
+)

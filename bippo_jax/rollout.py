@@ -1,0 +1,187 @@
+"""Collecting experience: corrupted observations in, actions out, over vmapped environments.
+
+One agent step, for B environments at once:
+
+    s_t (clean, from Brax) ─ corrupt ─> x_t, w_t ─ normalize ─> agent.step ─> a_t ─> env.step
+
+The corrupted observation for the *next* step is drawn right after the env step (its MAR
+mask depends on x_t and a_t), and carried as ``pending`` so that the bootstrap value at a
+segment's end and the next segment's first step see the very same x_{t+1}, w_{t+1}.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from bippo_jax import corruption, normalization
+from bippo_jax.agent import Agent, policy_distribution
+from bippo_jax.methods.base import StepInput
+
+
+@struct.dataclass
+class Corruption:
+    """The run's corruption setting: η, σ and β are array leaves (so they can be vmapped)."""
+
+    eta: jax.Array
+    sigma: jax.Array
+    mar: corruption.MarCoefficients
+    mechanism: str = struct.field(pytree_node=False, default="mcar")
+
+
+class EnvCarry(NamedTuple):
+    """Everything carried from one agent step to the next, for B environments."""
+
+    env_state: Any  # Brax State [B]
+    raw_obs: jax.Array  # pending x_t [B, D] (raw units, zeros where missing)
+    mask: jax.Array  # pending w_t [B, D] bool
+    raw_clean: jax.Array  # pending s_t [B, D]
+    prev_action: jax.Array  # a_{t−1} [B, A] (zeros at an episode start)
+    is_first: jax.Array  # [B] bool
+    agent_state: Any  # the imputer's state [B, ...]
+    episode_return: jax.Array  # [B] undiscounted return of the running episode
+
+
+class Transition(NamedTuple):
+    """One stored step ([C, L, B, ...] after a rollout)."""
+
+    inp: StepInput  # normalized, as the agent saw it
+    raw_obs: jax.Array  # x_t [D], for the normalizer
+    raw_clean: jax.Array  # s_t [D], for the oracle's normalizer
+    action: jax.Array  # a_t [A] (unclipped sample)
+    log_prob: jax.Array  # log π_old(a_t | ·)
+    value: jax.Array  # V_old
+    reward: jax.Array  # r_t · reward_scaling
+    termination: jax.Array  # [] float
+    truncation: jax.Array  # [] float
+    imputation_sq_error: jax.Array  # mean_i (ŝ_t,i − s_t,i)², normalized units
+
+
+class EpisodeStats(NamedTuple):
+    return_sum: jax.Array  # sum of returns of episodes that finished
+    count: jax.Array  # how many finished
+
+
+def noise_variance(norm: normalization.NormStats, sigma: jax.Array) -> jax.Array:
+    """diag(Σε) in normalized units: (σ·0.01 / std_i)²."""
+    return (corruption.noise_std(sigma) / normalization.std(norm)) ** 2
+
+
+def draw_observation(key, clean_obs, prev_obs, prev_action, setting: Corruption):
+    """Samples (x_t, w_t) for B environments from s_t and the previous x, a."""
+    keys = jax.random.split(key, clean_obs.shape[0])
+
+    def one(k, s, x_prev, a_prev):
+        p_missing = corruption.missing_probability(setting.mechanism, setting.eta, x_prev, a_prev, setting.mar)
+        return corruption.corrupt(k, s, p_missing, setting.sigma)
+
+    return jax.vmap(one)(keys, clean_obs, prev_obs, prev_action)
+
+
+def agent_input(carry: EnvCarry, norm: normalization.NormStats) -> StepInput:
+    return StepInput(
+        obs=normalization.normalize(norm, carry.raw_obs, carry.mask),
+        mask=carry.mask,
+        clean_obs=normalization.normalize(norm, carry.raw_clean),
+        prev_action=carry.prev_action,
+        is_first=carry.is_first,
+    )
+
+
+def reset(env, agent: Agent, params, key, num_envs: int, setting: Corruption) -> EnvCarry:
+    k_env, k_obs = jax.random.split(key)
+    env_state = env.reset(jax.random.split(k_env, num_envs))
+    zeros_obs = jnp.zeros_like(env_state.obs)
+    zeros_action = jnp.zeros((num_envs, env.action_size))
+    raw_obs, mask = draw_observation(k_obs, env_state.obs, zeros_obs, zeros_action, setting)
+    state = agent.initial_state(params)
+    agent_state = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs,) + x.shape), state)
+    return EnvCarry(
+        env_state=env_state,
+        raw_obs=raw_obs,
+        mask=mask,
+        raw_clean=env_state.obs,
+        prev_action=zeros_action,
+        is_first=jnp.ones((num_envs,), bool),
+        agent_state=agent_state,
+        episode_return=jnp.zeros((num_envs,)),
+    )
+
+
+def env_step(env, agent: Agent, params, norm, setting: Corruption, reward_scaling: float, carry: EnvCarry, key):
+    """One agent step in every environment. Returns (carry, (Transition [B], EpisodeStats))."""
+    k_action, k_obs = jax.random.split(key)
+    inp = agent_input(carry, norm)
+    noise_var = noise_variance(norm, setting.sigma)
+    agent_state, out = jax.vmap(agent.step, in_axes=(None, 0, 0, None))(params, carry.agent_state, inp, noise_var)
+    dist = policy_distribution(out.loc, out.log_std)
+    action, log_prob = dist.sample_and_log_prob(seed=k_action)
+    env_action = jnp.clip(action, -1.0, 1.0)
+    env_state = env.step(carry.env_state, env_action)
+
+    done = env_state.done.astype(bool)
+    truncation = env_state.info["truncation"].astype(jnp.float32)
+    termination = env_state.done.astype(jnp.float32) * (1.0 - truncation)
+    episode_return = carry.episode_return + env_state.reward
+    stats = EpisodeStats(
+        return_sum=jnp.sum(jnp.where(done, episode_return, 0.0)), count=jnp.sum(done.astype(jnp.float32))
+    )
+    prev_obs = jnp.where(done[:, None], 0.0, carry.raw_obs)
+    prev_action = jnp.where(done[:, None], 0.0, env_action)
+    raw_obs, mask = draw_observation(k_obs, env_state.obs, prev_obs, prev_action, setting)
+
+    transition = Transition(
+        inp=inp,
+        raw_obs=carry.raw_obs,
+        raw_clean=carry.raw_clean,
+        action=action,
+        log_prob=log_prob,
+        value=out.value,
+        reward=env_state.reward * reward_scaling,
+        termination=termination,
+        truncation=truncation,
+        imputation_sq_error=jnp.mean((out.imputation.imputed - inp.clean_obs) ** 2, axis=-1),
+    )
+    new_carry = EnvCarry(
+        env_state=env_state,
+        raw_obs=raw_obs,
+        mask=mask,
+        raw_clean=env_state.obs,
+        prev_action=prev_action,
+        is_first=done,
+        agent_state=agent_state,
+        episode_return=jnp.where(done, 0.0, episode_return),
+    )
+    return new_carry, (transition, stats)
+
+
+def rollout(env, agent: Agent, params, norm, setting: Corruption, reward_scaling: float, carry: EnvCarry, key,
+            num_chunks: int, seq_len: int):
+    """num_chunks × seq_len agent steps; records the agent state at each chunk's start.
+
+    Returns (carry, transitions [C, L, B, ...], start_states [C, B, ...], EpisodeStats summed).
+    """
+
+    def chunk(carry, chunk_key):
+        start_state = carry.agent_state
+        carry, (transitions, stats) = jax.lax.scan(
+            lambda c, k: env_step(env, agent, params, norm, setting, reward_scaling, c, k),
+            carry,
+            jax.random.split(chunk_key, seq_len),
+        )
+        return carry, (transitions, start_state, stats)
+
+    carry, (transitions, start_states, stats) = jax.lax.scan(chunk, carry, jax.random.split(key, num_chunks))
+    totals = EpisodeStats(return_sum=stats.return_sum.sum(), count=stats.count.sum())
+    return carry, transitions, start_states, totals
+
+
+def bootstrap_value(agent: Agent, params, norm, setting: Corruption, carry: EnvCarry) -> jax.Array:
+    """V of the pending observation after a segment [B]; the agent state is not advanced."""
+    inp = agent_input(carry, norm)
+    noise_var = noise_variance(norm, setting.sigma)
+    _, out = jax.vmap(agent.step, in_axes=(None, 0, 0, None))(params, carry.agent_state, inp, noise_var)
+    return out.value

@@ -1,0 +1,282 @@
+"""The trainer: ``make_train(config) -> train_fn``, one jitted program per training run.
+
+One call of ``train_fn(key, eta, sigma)`` is the whole run: ``lax.scan`` over updates, each
+
+  1. rollout: num_envs environments × unroll_length steps (``rollout.rollout``), storing
+     the agent state at every seq_len-step sequence start;
+  2. GAE on the stored values (``losses.gae``);
+  3. update_epochs passes of num_minibatches minibatches of whole sequences: the agent
+     re-runs every sequence from its stored start with the *current* parameters (BI-PPO
+     re-filters its beliefs: Algorithm 1, line 14) and J = −L^policy + λv L^value −
+     λp L̂^model − c_H H is minimized with Adam;
+  4. the observation normalizer absorbs the rollout's observed entries, and carried
+     agent states are mapped to the new coordinates.
+
+``jax.vmap(train_fn)(keys)`` trains several seeds at once; η and σ are array arguments,
+so ``jax.vmap(train_fn, in_axes=(None, 0))(key, etas)`` trains a robustness curve.
+
+Command line: ``python -m bippo_jax.train env=ant eta=0.3`` (see ``bippo_jax.cli``).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from bippo_jax import corruption, losses, normalization
+from bippo_jax.agent import Agent, policy_distribution
+from bippo_jax.config import Config, validate
+from bippo_jax.envs import make_env
+from bippo_jax.methods import make_imputer
+from bippo_jax.networks import ActorCritic
+from bippo_jax.rollout import (
+    Corruption,
+    EnvCarry,
+    Transition,
+    bootstrap_value,
+    noise_variance,
+    reset,
+    rollout,
+)
+
+
+class TrainState(NamedTuple):
+    params: Any
+    opt_state: Any
+    norm: normalization.NormStats
+    env: EnvCarry
+    setting: Corruption
+    key: jax.Array
+    update: jax.Array  # [] int32, updates done
+
+
+class Batch(NamedTuple):
+    """Sequences for the update, batch-major: [N, L, ...] (start_state [N, ...])."""
+
+    transitions: Transition
+    start_state: Any
+    advantages: jax.Array
+    targets: jax.Array
+
+
+METRIC_NAMES = (
+    "env_steps",
+    "episode_return",
+    "episodes",
+    "policy_objective",
+    "value_loss",
+    "model_nll",
+    "entropy",
+    "approx_kl",
+    "clip_fraction",
+    "imputation_mse",
+    "missing_fraction",
+    "grad_norm",
+)
+
+
+def make_agent(config: Config, obs_dim: int, action_dim: int) -> Agent:
+    actor_critic = ActorCritic(
+        action_dim=action_dim,
+        hidden=config.hidden_size,
+        share_first_layer=config.share_first_layer,
+        init_log_std=config.init_log_std,
+    )
+    return Agent(imputer=make_imputer(config), actor_critic=actor_critic, obs_dim=obs_dim, action_dim=action_dim)
+
+
+def make_optimizer(config: Config) -> optax.GradientTransformation:
+    return optax.chain(
+        optax.clip_by_global_norm(config.max_grad_norm),
+        optax.adam(config.learning_rate, eps=config.adam_eps),
+    )
+
+
+def _to_sequences(x: jax.Array) -> jax.Array:
+    """[C, L, B, ...] -> [C·B, L, ...]: one row per stored sequence."""
+    x = jnp.swapaxes(x, 1, 2)
+    return x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])
+
+
+def minibatch_loss(agent: Agent, config: Config, params, batch: Batch, noise_var: jax.Array):
+    """J on one minibatch of sequences; returns (J, metrics)."""
+    t = batch.transitions
+    _, out = jax.vmap(agent.unroll, in_axes=(None, 0, 0, None))(params, batch.start_state, t.inp, noise_var)
+    dist = policy_distribution(out.loc, out.log_std)
+    log_prob = dist.log_prob(t.action)
+    entropy = dist.entropy().mean()
+    advantages = losses.normalize_advantages(batch.advantages)
+    policy_objective, approx_kl, clip_fraction = losses.clipped_surrogate(
+        log_prob, t.log_prob, advantages, config.clip_eps
+    )
+    value_term = losses.value_loss(out.value, batch.targets)
+    model_log_lik = -jnp.mean(out.imputation.loss)
+    objective = losses.joint_objective(
+        policy_objective,
+        value_term,
+        model_log_lik,
+        entropy,
+        config.value_coef,
+        config.model_coef,
+        config.entropy_coef,
+    )
+    metrics = dict(
+        policy_objective=policy_objective,
+        value_loss=value_term,
+        model_nll=-model_log_lik,
+        entropy=entropy,
+        approx_kl=approx_kl,
+        clip_fraction=clip_fraction,
+    )
+    return objective, metrics
+
+
+def make_train(
+    config: Config, progress_fn: Callable[[dict[str, Any]], None] | None = None
+) -> Callable[..., tuple[TrainState, dict[str, jax.Array]]]:
+    """Builds ``train_fn(key, eta=None, sigma=None) -> (final TrainState, metrics)``.
+
+    ``metrics`` maps each name in METRIC_NAMES to an array [num_updates]. ``eta`` and
+    ``sigma`` default to the config's values and may be traced (vmapped) arrays.
+    ``progress_fn``, if given, is called on the host after every update with that
+    update's metrics (numpy scalars; once per vmapped element) through
+    ``jax.debug.callback``. Sizes are checked here, before anything is traced.
+    """
+    validate(config)
+    env = make_env(config.env, config.resolved_backend, config.episode_length, config.action_repeat)
+    obs_dim, action_dim = env.observation_size, env.action_size
+    agent = make_agent(config, obs_dim, action_dim)
+    optimizer = make_optimizer(config)
+    num_chunks = config.unroll_length // config.seq_len
+    num_sequences = config.num_sequences
+    minibatch_size = num_sequences // config.num_minibatches
+    observes_clean = agent.imputer.observes_clean
+    loss_fn = functools.partial(minibatch_loss, agent, config)
+
+    def update_normalizer(norm, transitions: Transition):
+        if not config.normalize_observations:
+            return norm
+        if observes_clean:
+            return normalization.update_stats(norm, transitions.raw_clean, jnp.ones_like(transitions.inp.mask))
+        return normalization.update_stats(norm, transitions.raw_obs, transitions.inp.mask)
+
+    def sgd_step(carry, minibatch: Batch):
+        params, opt_state, noise_var = carry
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, minibatch, noise_var)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        metrics["grad_norm"] = optax.global_norm(grads)
+        return (params, opt_state, noise_var), metrics
+
+    def epoch(carry, key, batch: Batch):
+        permutation = jax.random.permutation(key, num_sequences)
+        shuffled = jax.tree.map(
+            lambda x: x[permutation].reshape((config.num_minibatches, minibatch_size) + x.shape[1:]), batch
+        )
+        return jax.lax.scan(sgd_step, carry, shuffled)
+
+    def update_step(state: TrainState, _):
+        key, k_rollout, k_epochs = jax.random.split(state.key, 3)
+        env_carry, transitions, start_states, episodes = rollout(
+            env,
+            agent,
+            state.params,
+            state.norm,
+            state.setting,
+            config.reward_scaling,
+            state.env,
+            k_rollout,
+            num_chunks,
+            config.seq_len,
+        )
+        bootstrap = bootstrap_value(agent, state.params, state.norm, state.setting, env_carry)
+
+        def flat_time(x):  # [C, L, B, ...] -> [T, B, ...]
+            return x.reshape((config.unroll_length,) + x.shape[2:])
+
+        advantages, targets = losses.gae(
+            flat_time(transitions.reward),
+            flat_time(transitions.value),
+            bootstrap,
+            flat_time(transitions.termination),
+            flat_time(transitions.truncation),
+            config.gamma,
+            config.gae_lambda,
+        )
+
+        def chunked(x):  # [T, B] -> [C, L, B]
+            return x.reshape((num_chunks, config.seq_len) + x.shape[1:])
+
+        batch = Batch(
+            transitions=jax.tree.map(_to_sequences, transitions),
+            start_state=jax.tree.map(lambda x: x.reshape((num_sequences,) + x.shape[2:]), start_states),
+            advantages=_to_sequences(chunked(advantages)),
+            targets=_to_sequences(chunked(targets)),
+        )
+        assert batch.advantages.shape == (num_sequences, config.seq_len), batch.advantages.shape
+        noise_var = noise_variance(state.norm, state.setting.sigma)
+        (params, opt_state, _), sgd_metrics = jax.lax.scan(
+            lambda c, k: epoch(c, k, batch),
+            (state.params, state.opt_state, noise_var),
+            jax.random.split(k_epochs, config.update_epochs),
+        )
+
+        norm = update_normalizer(state.norm, transitions)
+        renormalize = jax.vmap(agent.imputer.renormalize, in_axes=(0, None, None))
+        env_carry = env_carry._replace(agent_state=renormalize(env_carry.agent_state, state.norm, norm))
+
+        update = state.update + 1
+        metrics = {name: jnp.mean(value) for name, value in sgd_metrics.items()}
+        metrics.update(
+            env_steps=update * config.steps_per_update,
+            episode_return=episodes.return_sum / jnp.maximum(episodes.count, 1.0),
+            episodes=episodes.count,
+            imputation_mse=jnp.mean(transitions.imputation_sq_error),
+            missing_fraction=1.0 - jnp.mean(transitions.inp.mask.astype(jnp.float32)),
+        )
+        metrics = {name: metrics[name] for name in METRIC_NAMES}
+        if progress_fn is not None:
+            jax.debug.callback(progress_fn, metrics)
+        new_state = TrainState(
+            params=params, opt_state=opt_state, norm=norm, env=env_carry, setting=state.setting, key=key, update=update
+        )
+        return new_state, metrics
+
+    def init_state(key, eta, sigma) -> TrainState:
+        k_params, k_mar, k_env, k_run = jax.random.split(key, 4)
+        setting = Corruption(
+            eta=jnp.asarray(config.eta if eta is None else eta, jnp.float32),
+            sigma=jnp.asarray(config.sigma if sigma is None else sigma, jnp.float32),
+            mar=corruption.init_mar_coefficients(k_mar, obs_dim, action_dim),
+            mechanism=config.mechanism,
+        )
+        params = agent.init(k_params)
+        return TrainState(
+            params=params,
+            opt_state=optimizer.init(params),
+            norm=normalization.init_stats(obs_dim),
+            env=reset(env, agent, params, k_env, config.num_envs, setting),
+            setting=setting,
+            key=k_run,
+            update=jnp.zeros((), jnp.int32),
+        )
+
+    def train_fn(key: jax.Array, eta: jax.Array | float | None = None, sigma: jax.Array | float | None = None):
+        state = init_state(key, eta, sigma)
+        return jax.lax.scan(update_step, state, None, length=config.num_updates)
+
+    return jax.jit(train_fn)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from bippo_jax.cli import main as cli_main
+
+    return cli_main(argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
