@@ -23,7 +23,8 @@ step is a function passed in.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -37,7 +38,7 @@ class Belief(NamedTuple):
     cov: jax.Array
 
 
-PredictFn = Callable[[jax.Array, jax.Array], Belief]  # (μ_t [D], a_t [A]) -> b̃_{t+1}
+PredictFn = Callable[[Belief, jax.Array], Belief]  # (b_t, a_t) -> b̃_{t+1}
 
 
 def symmetrize(matrix: jax.Array) -> jax.Array:
@@ -109,10 +110,11 @@ def filter_step(
 ) -> tuple[Belief, Belief, jax.Array]:
     """One filter step: predict b̃_t from b_{t−1}, score x_t, update to b_t.
 
-    b̃_t = N(f^μ(μ_{t−1}, a_{t−1}), f^Σ(μ_{t−1}, a_{t−1})), or the initial belief b̃_1 at
-    an episode's first step (``is_first``). Returns (b_t, b̃_t, log p(H x_t | b̃_t, Σε)).
+    b̃_t = predict_fn(b_{t−1}, a_{t−1}) — for BI-PPO N(f^μ(μ_{t−1}, a_{t−1}),
+    f^Σ(μ_{t−1}, a_{t−1})); for a linear-Gaussian system N(A μ + B a, A Σ Aᵀ + Q) —
+    or the initial belief b̃_1 at an episode's first step (``is_first``). Returns (b_t, b̃_t, log p(H x_t | b̃_t, Σε)).
     """
-    predicted = predict_fn(previous.mean, prev_action)
+    predicted = predict_fn(previous, prev_action)
     prior = jax.tree.map(lambda a, b: jnp.where(is_first, a, b), initial, predicted)
     log_lik = masked_log_likelihood(obs, mask, prior.mean, prior.cov + noise_cov)
     posterior = Belief(*kalman_update(prior.mean, prior.cov, obs, mask, noise_cov))

@@ -227,9 +227,7 @@ def make_config(overrides: dict[str, Any] | None = None) -> Config:
     types = _field_types()
     unknown = sorted(set(overrides) - set(types))
     if unknown:
-        raise ConfigError(
-            f"unknown config key(s) {', '.join(unknown)}; allowed keys: {', '.join(types)}"
-        )
+        raise ConfigError(f"unknown config key(s) {', '.join(unknown)}; allowed keys: {', '.join(types)}")
     typed: dict[str, Any] = {}
     for key, value in overrides.items():
         kind = types[key] if isinstance(types[key], str) else types[key].__name__
@@ -306,8 +304,7 @@ def validate(config: Config) -> None:
         raise ConfigError(f"seed={c.seed}: must be >= 0")
     if c.unroll_length % c.seq_len:
         raise ConfigError(
-            f"seq_len={c.seq_len} does not divide unroll_length={c.unroll_length}; "
-            "choose a seq_len that divides it"
+            f"seq_len={c.seq_len} does not divide unroll_length={c.unroll_length}; choose a seq_len that divides it"
         )
     if c.num_sequences % c.num_minibatches:
         raise ConfigError(

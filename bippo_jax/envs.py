@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import types
+import warnings
 
 import jax.numpy as jnp
 from brax import envs as brax_envs
@@ -53,7 +54,7 @@ def default_backend(name: str) -> str:
     return "generalized" if name == "swimmer" else "mjx"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def make_env(name: str, backend: str = "auto", episode_length: int = 1000, action_repeat: int = 1) -> Env:
     """Returns the Brax task ``name``, wrapped for training.
 
@@ -68,5 +69,7 @@ def make_env(name: str, backend: str = "auto", episode_length: int = 1000, actio
     backend = default_backend(name) if backend == "auto" else backend
     if backend == "generalized":
         _patch_brax_fluid()
-    env = brax_envs.get_environment(BRAX_NAMES[name], backend=backend)
+    with warnings.catch_warnings():  # Brax's notice that its own pipelines are unmaintained
+        warnings.filterwarnings("ignore", message="Brax System, piplines", category=UserWarning)
+        env = brax_envs.get_environment(BRAX_NAMES[name], backend=backend)
     return brax_envs.training.wrap(env, episode_length=episode_length, action_repeat=action_repeat)

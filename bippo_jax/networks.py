@@ -11,7 +11,7 @@ Networks know shapes, not tasks. Everything works on one unbatched input.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
@@ -89,9 +89,7 @@ class ActorCritic(nn.Module):
             self.value_torso = Torso(self.hidden)
         self.policy_head = Head(self.hidden, self.action_dim, 0.01)
         self.value_head = Head(self.hidden, 1, 1.0)
-        self.log_std = self.param(
-            "log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,)
-        )
+        self.log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,))
 
     def __call__(self, state: jax.Array, extra: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """Returns (loc [A], log_std [A], value [])."""
@@ -134,11 +132,11 @@ class InitialBelief(nn.Module):
     @nn.compact
     def __call__(self) -> tuple[jax.Array, jax.Array]:
         mean = self.param("mean", nn.initializers.zeros, (self.obs_dim,))
-        # softplus(0.5413) = 1: the initial prior is N(0, I), the normalizer's own guess.
+        # softplus(log(e − 1)) = 1: the initial prior is N(0, I), the normalizer's own guess.
         num_tril = self.obs_dim * (self.obs_dim + 1) // 2
         diag_index = np.diagonal(lower_triangular_indices(self.obs_dim))
         raw_init = np.zeros((num_tril,), np.float32)
-        raw_init[diag_index] = 0.5413
+        raw_init[diag_index] = np.log(np.expm1(1.0))
         raw = self.param("chol", lambda _key, shape: jnp.asarray(raw_init), (num_tril,))
         return mean, cholesky_from_raw(raw, self.obs_dim, 0.0)
 

@@ -158,8 +158,18 @@ def env_step(env, agent: Agent, params, norm, setting: Corruption, reward_scalin
     return new_carry, (transition, stats)
 
 
-def rollout(env, agent: Agent, params, norm, setting: Corruption, reward_scaling: float, carry: EnvCarry, key,
-            num_chunks: int, seq_len: int):
+def rollout(
+    env,
+    agent: Agent,
+    params,
+    norm,
+    setting: Corruption,
+    reward_scaling: float,
+    carry: EnvCarry,
+    key,
+    num_chunks: int,
+    seq_len: int,
+):
     """num_chunks × seq_len agent steps; records the agent state at each chunk's start.
 
     Returns (carry, transitions [C, L, B, ...], start_states [C, B, ...], EpisodeStats summed).

@@ -21,7 +21,8 @@ Command line: ``python -m bippo_jax.train env=ant eta=0.3`` (see ``bippo_jax.cli
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -52,6 +53,7 @@ class TrainState(NamedTuple):
     setting: Corruption
     key: jax.Array
     update: jax.Array  # [] int32, updates done
+    last_return: jax.Array  # [] mean return of the latest update in which episodes finished
 
 
 class Batch(NamedTuple):
@@ -230,10 +232,14 @@ def make_train(
         env_carry = env_carry._replace(agent_state=renormalize(env_carry.agent_state, state.norm, norm))
 
         update = state.update + 1
+        # Episodes end in bursts (all envs start together): between bursts, report the last.
+        last_return = jnp.where(
+            episodes.count > 0, episodes.return_sum / jnp.maximum(episodes.count, 1.0), state.last_return
+        )
         metrics = {name: jnp.mean(value) for name, value in sgd_metrics.items()}
         metrics.update(
             env_steps=update * config.steps_per_update,
-            episode_return=episodes.return_sum / jnp.maximum(episodes.count, 1.0),
+            episode_return=last_return,
             episodes=episodes.count,
             imputation_mse=jnp.mean(transitions.imputation_sq_error),
             missing_fraction=1.0 - jnp.mean(transitions.inp.mask.astype(jnp.float32)),
@@ -242,7 +248,14 @@ def make_train(
         if progress_fn is not None:
             jax.debug.callback(progress_fn, metrics)
         new_state = TrainState(
-            params=params, opt_state=opt_state, norm=norm, env=env_carry, setting=state.setting, key=key, update=update
+            params=params,
+            opt_state=opt_state,
+            norm=norm,
+            env=env_carry,
+            setting=state.setting,
+            key=key,
+            update=update,
+            last_return=last_return,
         )
         return new_state, metrics
 
@@ -263,6 +276,7 @@ def make_train(
             setting=setting,
             key=k_run,
             update=jnp.zeros((), jnp.int32),
+            last_return=jnp.zeros((), jnp.float32),
         )
 
     def train_fn(key: jax.Array, eta: jax.Array | float | None = None, sigma: jax.Array | float | None = None):

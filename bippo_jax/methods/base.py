@@ -13,7 +13,8 @@ and scans over time, in the rollout and again (with current parameters) in the u
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple, Protocol
+from collections.abc import Callable
+from typing import Any, NamedTuple, Protocol
 
 import jax
 

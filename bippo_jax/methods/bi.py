@@ -88,7 +88,9 @@ class BeliefImputer:
         if not self.share_first_layer:
             first_layer = lambda s: torso.apply(params["torso"], s)  # noqa: E731
 
-        def predict(mean, action):
+        def predict(belief, action):
+            # The paper's linearization: b̃_{t+1} = T(· | E[s_t], a_t); Σ_t is not propagated.
+            mean = belief.mean
             next_mean, chol = transition.apply(params["transition"], first_layer(mean), mean, action)
             return Belief(next_mean, chol @ chol.T)
 

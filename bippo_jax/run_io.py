@@ -1,0 +1,136 @@
+"""Host-side run output: the run folder, progress lines, the metrics CSV, final parameters.
+
+Nothing here is traced. Files are written to a temporary name and renamed into place, so
+a run killed mid-write never leaves a half-written file under the final name.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import io
+import math
+import os
+import sys
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from flax import serialization
+
+
+class RunDirError(OSError):
+    """The output folder cannot be created or written."""
+
+
+def make_run_dir(out_dir: str, name: str) -> str:
+    """Creates ``out_dir/name-YYYYmmdd-HHMMSS`` and checks that it is writable."""
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    path = os.path.join(out_dir, f"{name}-{stamp}")
+    suffix = 1
+    while os.path.exists(path):
+        suffix += 1
+        path = os.path.join(out_dir, f"{name}-{stamp}-{suffix}")
+    try:
+        os.makedirs(path)
+        probe = os.path.join(path, ".write-test")
+        with open(probe, "w") as f:
+            f.write("ok")
+        os.remove(probe)
+    except OSError as e:
+        raise RunDirError(f"out_dir={out_dir!r} is not writable: {e.strerror or e}") from None
+    return path
+
+
+def write_atomic(path: str, data: bytes | str) -> None:
+    tmp = f"{path}.tmp-{os.getpid()}"
+    mode = "wb" if isinstance(data, bytes) else "w"
+    with open(tmp, mode) as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def metrics_rows(metrics: Mapping[str, np.ndarray], num_seeds: int, seed: int) -> list[dict[str, Any]]:
+    """Flattens metrics ([U] or [S, U] arrays) into CSV rows, one per (seed, update)."""
+    arrays = {k: np.asarray(v).reshape(num_seeds, -1) for k, v in metrics.items()}
+    num_updates = next(iter(arrays.values())).shape[1]
+    rows = []
+    for s in range(num_seeds):
+        for u in range(num_updates):
+            row = {"seed_index": s, "seed": seed, "update": u + 1}
+            row.update({k: float(v[s, u]) for k, v in arrays.items()})
+            rows.append(row)
+    return rows
+
+
+def write_metrics_csv(path: str, rows: list[dict[str, Any]]) -> None:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomic(path, buffer.getvalue())
+
+
+def write_params(path: str, tree: Any) -> None:
+    write_atomic(path, serialization.to_bytes(tree))
+
+
+def first_nonfinite(metrics: Mapping[str, np.ndarray]) -> tuple[str, int] | None:
+    """(metric name, 1-based update) of the earliest NaN/Inf, or None."""
+    earliest = None
+    for name, value in metrics.items():
+        value = np.asarray(value)
+        bad = ~np.isfinite(value.reshape(-1, value.shape[-1]))
+        if bad.any():
+            update = int(np.argmax(bad.any(0))) + 1
+            if earliest is None or update < earliest[1]:
+                earliest = (name, update)
+    return earliest
+
+
+class Progress:
+    """Prints one line per ``every`` updates from ``jax.debug.callback`` calls.
+
+    Under ``vmap`` (several seeds or settings) the callback fires once per element with
+    the same update; those calls arrive together, so they are buffered and averaged.
+    """
+
+    def __init__(self, num_updates: int, steps_per_update: int, every: int, stream=None):
+        self.num_updates = num_updates
+        self.steps_per_update = steps_per_update
+        self.every = every
+        self.stream = stream or sys.stdout
+        self._buffer: list[Mapping[str, Any]] = []
+        self._first: tuple[float, int] | None = None
+
+    def __call__(self, metrics: Mapping[str, Any]) -> None:
+        if self._buffer and float(metrics["env_steps"]) != float(self._buffer[0]["env_steps"]):
+            self.flush()
+        self._buffer.append({k: float(np.asarray(v)) for k, v in metrics.items()})
+
+    def flush(self) -> None:
+        if not self._buffer:
+            return
+        rows, self._buffer = self._buffer, []
+        update = int(round(rows[0]["env_steps"] / self.steps_per_update))
+        now = time.perf_counter()
+        if self._first is None:
+            self._first = (now, update)
+        if update % self.every and update != self.num_updates:
+            return
+        mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+        start_time, start_update = self._first
+        elapsed = now - start_time
+        rate = (update - start_update) * self.steps_per_update * len(rows) / elapsed if elapsed > 0 else math.nan
+        eta_s = (self.num_updates - update) * self.steps_per_update * len(rows) / rate if rate > 0 else math.nan
+        line = (
+            f"update {update:>5}/{self.num_updates}  steps {int(mean['env_steps']):>11,}"
+            f"  steps/s {rate:>9,.0f}  return {mean['episode_return']:9.2f}"
+            f"  model_nll {mean['model_nll']:8.3f}  imputation_mse {mean['imputation_mse']:.4f}"
+        )
+        if math.isfinite(eta_s):
+            line += f"  eta {eta_s:5.0f}s"
+        print(line, file=self.stream, flush=True)

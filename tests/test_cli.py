@@ -1,0 +1,109 @@
+"""The command line: bad input fails fast with a message naming the key; a tiny run writes its folder."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from bippo_jax.config import ConfigError, make_config
+
+BAD_INPUTS = [
+    (["env=pong"], "env='pong' is unknown; allowed: ant"),
+    (["method=sac"], "method='sac' is unknown; allowed: bi"),
+    (["colour=blue"], "unknown config key(s) colour"),
+    (["eta=1.0"], "eta=1.0: the missing ratio must lie in [0, 1)"),
+    (["eta=-0.1"], "eta=-0.1"),
+    (["sigma=-1"], "sigma=-1.0: the noise factor must be >= 0"),
+    (["num_envs=0"], "num_envs=0: must be a positive integer"),
+    (["total_steps=-5"], "total_steps=-5"),
+    (["num_envs=2.5"], "num_envs='2.5': expected an integer"),
+    (["seq_len=48"], "seq_len=48 does not divide unroll_length=64"),
+    (["num_minibatches=3"], "num_minibatches=3 does not divide the 64 sequences"),
+    (["mechanism=mnar"], "mechanism='mnar' is unknown; allowed: mcar, mar"),
+    (["preset=tpu"], "preset='tpu' is unknown"),
+    (["env=swimmer", "backend=mjx"], "backend='mjx' has no swimmer"),
+    (["eta"], "argument 'eta' is not of the form key=value"),
+    (["share_first_layer=maybe"], "expected a boolean"),
+]
+
+
+@pytest.mark.parametrize("args, message", BAD_INPUTS)
+def test_bad_input_exits_nonzero_with_message_before_compiling(args, message, tmp_path):
+    start = time.perf_counter()
+    result = subprocess.run(
+        [sys.executable, "-m", "bippo_jax.train", *args, f"out_dir={tmp_path}"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2, result.stderr
+    assert message in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr
+    assert not os.listdir(tmp_path)  # no run folder for a rejected config
+    assert time.perf_counter() - start < 60  # nothing was compiled
+
+
+def test_unwritable_out_dir_is_a_clear_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    result = subprocess.run(
+        [sys.executable, "-m", "bippo_jax.train", f"out_dir={blocker}"], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 2
+    assert f"out_dir={str(blocker)!r} is not writable" in result.stderr
+
+
+def test_make_config_types_and_presets():
+    config = make_config({"total_steps": "2e6", "eta": "0.3", "share_first_layer": "false", "preset": "paper"})
+    assert config.total_steps == 2_000_000 and config.eta == 0.3 and config.share_first_layer is False
+    assert config.update_epochs == 10 and config.num_minibatches == 32  # the paper's PPO settings
+    assert config.steps_per_update == 2048
+    gpu = make_config({"preset": "gpu"})
+    assert gpu.num_envs == 4096 and gpu.steps_per_update == 327_680
+    with pytest.raises(ConfigError, match="eta"):
+        make_config({"eta": 1.5})
+
+
+def test_help_lists_every_key():
+    result = subprocess.run([sys.executable, "-m", "bippo_jax.train", "help"], capture_output=True, text=True)
+    assert result.returncode == 0
+    for key in ("env=", "method=", "eta=", "sigma=", "mechanism=", "num_seeds=", "total_steps=", "out_dir="):
+        assert key in result.stdout
+
+
+def test_tiny_cli_run_writes_config_metrics_and_params(tmp_path):
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "bippo_jax.train",
+            "method=ppo",
+            "total_steps=1024",
+            "num_envs=8",
+            "unroll_length=32",
+            "seq_len=32",
+            "num_minibatches=2",
+            "update_epochs=1",
+            "episode_length=50",
+            "log_every=1",
+            f"out_dir={tmp_path}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "compiling" in result.stdout and "update     4/4" in result.stdout and "steps/s" in result.stdout
+    (run_dir,) = [tmp_path / d for d in os.listdir(tmp_path)]
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["method"] == "ppo" and config["num_envs"] == 8
+    with open(run_dir / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 4 and float(rows[-1]["env_steps"]) == 1024
+    assert (run_dir / "params.msgpack").stat().st_size > 1000

@@ -1,0 +1,72 @@
+"""Losses and normalizer against hand-computed values."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from bippo_jax import losses, normalization
+
+
+def test_gae_hand_computed_with_termination_and_truncation():
+    gamma, lam = 0.9, 0.5
+    # one env, four steps: step 1 terminates, step 3 is truncated
+    rewards = jnp.array([[1.0], [2.0], [3.0], [4.0]])
+    values = jnp.array([[0.5], [1.0], [1.5], [2.0]])
+    terminations = jnp.array([[0.0], [1.0], [0.0], [0.0]])
+    truncations = jnp.array([[0.0], [0.0], [0.0], [1.0]])
+    bootstrap = jnp.array([10.0])
+    adv, targets = losses.gae(rewards, values, bootstrap, terminations, truncations, gamma, lam)
+    # step 3 truncated: δ3 = 0, Â3 = 0
+    # step 2: δ2 = 3 + 0.9·2.0 − 1.5 = 3.3; the chain stops at the truncated step: Â2 = 3.3 + 0.45·0 = 3.3
+    # step 1 terminates: δ1 = 2 − 1 = 1; Â1 = 1
+    # step 0: δ0 = 1 + 0.9·1.0 − 0.5 = 1.4; Â0 = 1.4 + 0.45·1 = 1.85
+    np.testing.assert_allclose(adv[:, 0], [1.85, 1.0, 3.3, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(targets[:, 0], [2.35, 2.0, 4.8, 2.0], rtol=1e-6)
+
+
+def test_gae_bootstraps_the_last_step():
+    adv, _ = losses.gae(
+        jnp.array([[1.0]]), jnp.array([[2.0]]), jnp.array([5.0]), jnp.zeros((1, 1)), jnp.zeros((1, 1)), 0.9, 0.95
+    )
+    np.testing.assert_allclose(adv[0, 0], 1.0 + 0.9 * 5.0 - 2.0, rtol=1e-6)
+
+
+def test_clipped_surrogate_hand_computed():
+    old = jnp.log(jnp.array([0.5, 0.5, 0.5]))
+    new = jnp.log(jnp.array([0.75, 0.25, 0.55]))  # ratios 1.5, 0.5, 1.1
+    adv = jnp.array([1.0, -2.0, 3.0])
+    objective, kl, clip_fraction = losses.clipped_surrogate(new, old, adv, 0.2)
+    # min(1.5·1, 1.2·1) = 1.2; min(0.5·−2, 0.8·−2) = −1.6; min(1.1·3, 1.1·3) = 3.3
+    np.testing.assert_allclose(objective, (1.2 - 1.6 + 3.3) / 3, rtol=1e-6)
+    ratios = np.array([1.5, 0.5, 1.1])
+    np.testing.assert_allclose(kl, np.mean(ratios - 1 - np.log(ratios)), rtol=1e-5)
+    np.testing.assert_allclose(clip_fraction, 2 / 3, rtol=1e-6)
+
+
+def test_value_loss_and_joint_objective():
+    np.testing.assert_allclose(losses.value_loss(jnp.array([1.0, 3.0]), jnp.array([0.0, 1.0])), 0.5 * 2.5)
+    j = losses.joint_objective(2.0, 3.0, -4.0, 0.5, value_coef=1.0, model_coef=0.5, entropy_coef=0.1)
+    np.testing.assert_allclose(j, -2.0 + 3.0 + 2.0 - 0.05, rtol=1e-6)
+
+
+def test_normalizer_counts_only_observed_entries():
+    rng = np.random.default_rng(0)
+    x = rng.normal(loc=[1.0, -2.0, 5.0], scale=[1.0, 3.0, 0.5], size=(500, 3))
+    mask = rng.uniform(size=x.shape) > np.array([0.0, 0.5, 0.9])
+    stats = normalization.init_stats(3)
+    for chunk in np.array_split(np.arange(500), 7):  # several merges
+        stats = normalization.update_stats(stats, jnp.asarray(x[chunk] * mask[chunk]), jnp.asarray(mask[chunk]))
+    for i in range(3):
+        seen = x[mask[:, i], i]
+        np.testing.assert_allclose(stats.count[i], len(seen))
+        np.testing.assert_allclose(stats.mean[i], seen.mean(), rtol=1e-5)
+        np.testing.assert_allclose(normalization.std(stats)[i], seen.std(), rtol=1e-4)
+    z = normalization.normalize(stats, jnp.asarray(x * mask), jnp.asarray(mask))
+    np.testing.assert_array_equal(np.asarray(z)[~mask], 0.0)
+
+
+def test_normalizer_never_observed_dimension_is_identity():
+    stats = normalization.update_stats(normalization.init_stats(2), jnp.ones((4, 2)), jnp.array([[1, 0]] * 4, bool))
+    np.testing.assert_allclose(normalization.std(stats), [normalization.STD_MIN, 1.0])
+    np.testing.assert_allclose(stats.mean, [1.0, 0.0])

@@ -1,0 +1,109 @@
+"""Imputers on hand-made inputs: BI's belief reset, renormalization and parameter sharing."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bippo_jax import normalization
+from bippo_jax.belief import Belief
+from bippo_jax.config import make_config
+from bippo_jax.methods import StepInput
+from bippo_jax.methods.bi import BeliefImputer
+from bippo_jax.networks import ActorCritic
+from bippo_jax.train import make_agent
+
+D, A = 4, 2
+
+
+def step_input(obs, mask, is_first, prev_action=None):
+    return StepInput(
+        obs=jnp.asarray(obs, jnp.float32),
+        mask=jnp.asarray(mask, bool),
+        clean_obs=jnp.zeros(D),
+        prev_action=jnp.zeros(A) if prev_action is None else prev_action,
+        is_first=jnp.asarray(is_first),
+    )
+
+
+def test_bi_resets_to_the_learned_initial_belief_at_episode_start():
+    agent = make_agent(make_config({"method": "bi"}), D, A)
+    params = agent.init(jax.random.PRNGKey(0))
+    noise_var = jnp.full((D,), 1e-4)
+    far_away = Belief(mean=jnp.full((D,), 50.0), cov=jnp.eye(D) * 1e-6)
+    nothing_seen = step_input(np.zeros(D), np.zeros(D), True)
+    state, out = agent.step(params, far_away, nothing_seen, noise_var)
+    # all missing at an episode start: the belief is b̃_1 = N(0, I) (its initialization)
+    np.testing.assert_allclose(state.mean, 0.0, atol=1e-6)
+    np.testing.assert_allclose(state.cov, np.eye(D), atol=1e-5)
+    np.testing.assert_allclose(out.imputation.loss, 0.0, atol=1e-6)  # nothing observed, nothing scored
+    # not an episode start: the prediction from the carried belief is used instead
+    state2, _ = agent.step(params, far_away, step_input(np.zeros(D), np.zeros(D), False), noise_var)
+    assert float(jnp.abs(state2.mean - 50.0).max()) < 1.0
+
+
+def test_bi_belief_follows_observed_dimensions_and_keeps_uncertainty_on_missing_ones():
+    agent = make_agent(make_config({"method": "bi"}), D, A)
+    params = agent.init(jax.random.PRNGKey(1))
+    obs = np.array([1.0, -2.0, 0.0, 0.5])
+    mask = np.array([1, 1, 0, 1])
+    state, out = agent.step(params, agent.initial_state(params), step_input(obs * mask, mask, True), jnp.full(D, 1e-6))
+    np.testing.assert_allclose(state.mean[mask == 1], obs[mask == 1], atol=1e-4)
+    std = np.asarray(out.imputation.extra)  # belief_features=diag: √diag Σ
+    assert std[2] > 0.5 and np.all(std[mask == 1] < 0.01)
+
+
+def test_bi_renormalize_keeps_the_raw_space_belief():
+    imputer = BeliefImputer()
+    rng = np.random.default_rng(0)
+    old = normalization.update_stats(
+        normalization.init_stats(D), jnp.asarray(rng.normal(size=(50, D))), jnp.ones((50, D))
+    )
+    new = normalization.update_stats(old, jnp.asarray(rng.normal(3.0, 4.0, size=(50, D))), jnp.ones((50, D)))
+    z = Belief(mean=jnp.asarray(rng.normal(size=D), jnp.float32), cov=jnp.eye(D) * 0.3 + 0.1)
+    z_new = imputer.renormalize(z, old, new)
+
+    def raw(b, stats):
+        s = normalization.std(stats)
+        return stats.mean + s * b.mean, b.cov * s[:, None] * s[None, :]
+
+    for a, b in zip(raw(z, old), raw(z_new, new), strict=False):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_transition_shares_the_policys_first_layer():
+    agent = make_agent(make_config({"method": "bi", "share_first_layer": True}), D, A)
+    params = agent.init(jax.random.PRNGKey(0))
+    assert "torso" not in params["imputer"]  # no first layer of its own
+
+    def model_nll(p):
+        carried = Belief(mean=jnp.full((D,), 0.5), cov=jnp.eye(D))  # μ ≠ 0, so the kernel's gradient is non-zero
+        _, out = agent.step(p, carried, step_input(np.ones(D), np.ones(D), False), jnp.full(D, 1e-2))
+        return out.imputation.loss
+
+    grads = jax.grad(model_nll)(params)
+    torso_grad = grads["actor_critic"]["params"]["torso"]
+    assert float(jnp.abs(torso_grad["Dense_0"]["kernel"]).sum()) > 0  # the model loss reaches the shared layer
+    # …and the policy head is untouched by the model loss
+    assert float(jnp.abs(grads["actor_critic"]["params"]["policy_head"]["Dense_0"]["kernel"]).sum()) == 0
+    separate = make_agent(make_config({"method": "bi", "share_first_layer": False}), D, A)
+    assert "torso" in separate.init(jax.random.PRNGKey(0))["imputer"]
+
+
+def test_oracle_sees_clean_state_and_zero_sees_zero_filled_obs():
+    config = make_config({"method": "ppo"})
+    oracle = make_agent(config, D, A)
+    zero = make_agent(make_config({"method": "zero"}), D, A)
+    inp = StepInput(
+        obs=jnp.array([1.0, 0.0, 0.0, 2.0]),
+        mask=jnp.array([1, 0, 0, 1], bool),
+        clean_obs=jnp.array([1.0, 5.0, 6.0, 2.0]),
+        prev_action=jnp.zeros(A),
+        is_first=jnp.array(False),
+    )
+    for agent, want in ((oracle, inp.clean_obs), (zero, inp.obs)):
+        params = agent.init(jax.random.PRNGKey(0))
+        _, out = agent.step(params, agent.initial_state(params), inp, jnp.ones(D))
+        np.testing.assert_array_equal(out.imputation.state, want)
+        assert isinstance(agent.actor_critic, ActorCritic)

@@ -1,0 +1,90 @@
+"""End to end: a tiny BI-PPO run on inverted_pendulum (MJX) learns; vmap over seeds and η works.
+
+One compiled program serves every test here (module fixture): two runs at once, vmapped
+over (seed, η), with the paper's MAR mechanism.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bippo_jax.config import make_config
+from bippo_jax.train import METRIC_NAMES, make_train
+
+ETAS = (0.0, 0.3)
+NUM_UPDATES = 30
+
+
+@pytest.fixture(scope="module")
+def config():
+    return make_config(
+        dict(
+            env="inverted_pendulum",
+            method="bi",
+            mechanism="mar",
+            total_steps=NUM_UPDATES * 32 * 64,
+            num_envs=32,
+            unroll_length=64,
+            seq_len=32,
+            num_minibatches=4,
+            update_epochs=4,
+            episode_length=200,
+        )
+    )
+
+
+@pytest.fixture(scope="module")
+def trained(config):
+    train_fn = make_train(config)
+    keys = jax.random.split(jax.random.PRNGKey(0), len(ETAS))
+    state, metrics = jax.jit(jax.vmap(train_fn))(keys, jnp.asarray(ETAS))
+    return state, jax.tree.map(np.asarray, metrics)
+
+
+def test_metrics_have_one_row_per_run_and_update(trained):
+    _, metrics = trained
+    assert set(metrics) == set(METRIC_NAMES)
+    for name, value in metrics.items():
+        assert value.shape == (len(ETAS), NUM_UPDATES), name
+        assert np.all(np.isfinite(value)), name
+    np.testing.assert_array_equal(metrics["env_steps"][0], np.arange(1, NUM_UPDATES + 1) * 2048)
+
+
+def test_each_run_uses_its_own_eta(trained):
+    _, metrics = trained
+    missing = metrics["missing_fraction"].mean(1)
+    assert missing[0] == 0.0
+    # MAR with η = 0.3: at least ζ = 1 − √0.7 ≈ 0.16 missing, at most η
+    assert 0.16 <= missing[1] <= 0.3
+
+
+def test_bi_ppo_learns_inverted_pendulum(trained):
+    """A random policy balances ~6 steps; both runs must clearly beat that."""
+    _, metrics = trained
+    returns = metrics["episode_return"]
+    early, late = returns[:, :3].mean(1), returns[:, -5:].mean(1)
+    assert np.all(early < 15), early
+    assert np.all(late > 30), late
+
+
+def test_transition_model_learns(trained):
+    """The model's negative log-likelihood and the belief's imputation error both fall."""
+    _, metrics = trained
+    nll, mse = metrics["model_nll"], metrics["imputation_mse"]
+    assert np.all(nll[:, -3:].mean(1) < nll[:, :3].mean(1) - 1.0), nll
+    assert mse[1, -3:].mean() < 0.5 * mse[1, :3].mean(), mse[1]
+
+
+def test_final_state_is_batched_per_run_and_finite(trained, config):
+    state, _ = trained
+    assert state.update.shape == (len(ETAS),) and np.all(np.asarray(state.update) == NUM_UPDATES)
+    np.testing.assert_allclose(state.setting.eta, ETAS)
+    assert state.env.agent_state.cov.shape == (len(ETAS), config.num_envs, 4, 4)
+    for leaf in jax.tree.leaves(state.params):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    # the two runs were trained from different seeds
+    kernel = state.params["actor_critic"]["params"]["torso"]["Dense_0"]["kernel"]
+    assert not np.allclose(kernel[0], kernel[1])
