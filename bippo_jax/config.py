@@ -164,8 +164,8 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         log_every=20,
     ),
     # The GPU default: Brax's published Ant sample layout (4096 envs, 327,680 env steps
-    # per update in 32 minibatches of 10,240 steps, 4 epochs), with reward scaling and
-    # an entropy bonus as in Brax's Ant settings.
+    # per update in 32 minibatches of 10,240 steps, 4 epochs), with the discount, reward
+    # scaling and entropy bonus of Brax's tuned Ant settings.
     "gpu": dict(
         episode_length=1000,
         total_steps=50_000_000,
@@ -174,6 +174,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         seq_len=80,
         num_minibatches=32,
         update_epochs=4,
+        gamma=0.97,
         reward_scaling=10.0,
         entropy_coef=1e-2,
         log_every=5,

@@ -228,8 +228,9 @@ def make_train(
         )
 
         norm = update_normalizer(state.norm, transitions)
-        renormalize = jax.vmap(agent.imputer.renormalize, in_axes=(0, None, None))
-        env_carry = env_carry._replace(agent_state=renormalize(env_carry.agent_state, state.norm, norm))
+        if jax.tree.leaves(env_carry.agent_state):  # stateless methods carry ()
+            renormalize = jax.vmap(agent.imputer.renormalize, in_axes=(0, None, None))
+            env_carry = env_carry._replace(agent_state=renormalize(env_carry.agent_state, state.norm, norm))
 
         update = state.update + 1
         # Episodes end in bursts (all envs start together): between bursts, report the last.

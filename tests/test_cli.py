@@ -11,6 +11,7 @@ import time
 
 import pytest
 
+from bippo_jax.cli import main
 from bippo_jax.config import ConfigError, make_config
 
 BAD_INPUTS = [
@@ -34,7 +35,15 @@ BAD_INPUTS = [
 
 
 @pytest.mark.parametrize("args, message", BAD_INPUTS)
-def test_bad_input_exits_nonzero_with_message_before_compiling(args, message, tmp_path):
+def test_bad_input_is_rejected_with_a_message_naming_the_key(args, message, tmp_path, capsys):
+    assert main([*args, f"out_dir={tmp_path}"]) == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+    assert not os.listdir(tmp_path)  # no run folder for a rejected config
+
+
+@pytest.mark.parametrize("args, message", [BAD_INPUTS[0], BAD_INPUTS[3]])
+def test_bad_input_exits_nonzero_before_compiling(args, message, tmp_path):
     start = time.perf_counter()
     result = subprocess.run(
         [sys.executable, "-m", "bippo_jax.train", *args, f"out_dir={tmp_path}"],
@@ -45,7 +54,6 @@ def test_bad_input_exits_nonzero_with_message_before_compiling(args, message, tm
     assert result.returncode == 2, result.stderr
     assert message in result.stderr, result.stderr
     assert "Traceback" not in result.stderr
-    assert not os.listdir(tmp_path)  # no run folder for a rejected config
     assert time.perf_counter() - start < 60  # nothing was compiled
 
 

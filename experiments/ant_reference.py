@@ -1,0 +1,165 @@
+"""BI-PPO vs the oracle PPO vs Brax's own PPO on Ant, same budget and env count, one process.
+
+    python experiments/ant_reference.py --steps 10000000 --out experiments/results/ant_reference
+
+Runs, in order: (1) BI-PPO on Ant with the paper's MAR mechanism, η = 0.3, σ = 1;
+(2) our oracle ``ppo`` on clean Ant; (3) ``brax.training.agents.ppo.train`` with Brax's
+published Ant settings and the same num_envs and number of env steps. Writes one learning
+curve CSV per run (reward vs env steps), a JSON summary with device, jax version, date and
+configs, and prints a short table last. Each run's results are written as soon as it
+finishes, so a run cut short still leaves the earlier ones.
+
+Rewards are not the same statistic: ours is the mean undiscounted return of the training
+episodes (stochastic policy, corrupted observations for BI-PPO), Brax's is its periodic
+evaluation (128 eval envs, stochastic policy as in its default).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def write_curve(path: str, steps, rewards) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["env_steps", "episode_reward"])
+        writer.writerows(zip(np.asarray(steps).tolist(), np.asarray(rewards).tolist(), strict=True))
+
+
+def run_ours(name: str, overrides: dict, out: str) -> dict:
+    from bippo_jax.config import make_config
+    from bippo_jax.run_io import Progress
+    from bippo_jax.train import make_train
+
+    config = make_config(overrides)
+    progress = Progress(config.num_updates, config.steps_per_update, config.log_every)
+    train_fn = make_train(config, progress_fn=progress)
+    key = jax.random.PRNGKey(config.seed)
+    start = time.perf_counter()
+    compiled = train_fn.lower(key).compile()
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    _, metrics = compiled(key)
+    metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))
+    train_s = time.perf_counter() - start
+    progress.flush()
+    steps = config.num_updates * config.steps_per_update
+    write_curve(f"{out}/{name}_curve.csv", metrics["env_steps"], metrics["episode_return"])
+    return {
+        "name": name,
+        "config": config.to_dict(),
+        "env_steps": steps,
+        "compile_s": compile_s,
+        "train_s": train_s,
+        "steps_per_s": steps / train_s,
+        "final_reward": float(metrics["episode_return"][-1]),
+        "best_reward": float(metrics["episode_return"].max()),
+        "final_imputation_mse": float(metrics["imputation_mse"][-1]),
+        "finite": bool(all(np.all(np.isfinite(v)) for v in metrics.values())),
+    }
+
+
+def run_brax(num_steps: int, num_envs: int, out: str) -> dict:
+    if not hasattr(jax, "device_put_replicated"):  # brax 0.14.2 calls this removed function
+        jax.device_put_replicated = lambda x, devs: jax.tree.map(
+            lambda a: jnp.broadcast_to(jnp.asarray(a), (len(devs),) + jnp.shape(a)), x
+        )
+    from brax import envs
+    from brax.training.agents.ppo import train as brax_ppo
+
+    settings = dict(  # Brax's published Ant settings (brax/training/learner README, mjx)
+        num_timesteps=num_steps,
+        num_evals=10,
+        reward_scaling=10,
+        episode_length=1000,
+        normalize_observations=True,
+        action_repeat=1,
+        unroll_length=5,
+        num_minibatches=32,
+        num_updates_per_batch=4,
+        discounting=0.97,
+        learning_rate=3e-4,
+        entropy_cost=1e-2,
+        num_envs=num_envs,
+        batch_size=2048,
+        seed=1,
+    )
+    times, steps, rewards = [], [], []
+
+    def progress(step, metrics):
+        times.append(time.perf_counter())
+        steps.append(int(step))
+        rewards.append(float(metrics["eval/episode_reward"]))
+        print(f"brax step {step:>11,}  eval reward {rewards[-1]:9.2f}", flush=True)
+
+    env = envs.get_environment("ant", backend="mjx")
+    start = time.perf_counter()
+    brax_ppo.train(environment=env, progress_fn=progress, **settings)
+    total_s = time.perf_counter() - start
+    write_curve(f"{out}/brax_ppo_curve.csv", steps, rewards)
+    # The first progress call comes after compilation and the step-0 evaluation.
+    train_s = times[-1] - times[0]
+    return {
+        "name": "brax_ppo",
+        "config": settings,
+        "env_steps": steps[-1],
+        "compile_s": times[0] - start,
+        "train_s": train_s,
+        "total_s": total_s,
+        "steps_per_s": (steps[-1] - steps[0]) / train_s,
+        "final_reward": rewards[-1],
+        "best_reward": max(rewards),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=10_000_000)
+    parser.add_argument("--num-envs", type=int, default=4096)
+    parser.add_argument("--out", default="experiments/results/ant_reference")
+    parser.add_argument("--only", default="bi,ppo,brax", help="comma-separated subset of bi,ppo,brax")
+    args = parser.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+    common = dict(preset="gpu", env="ant", total_steps=args.steps, num_envs=args.num_envs, sigma=1.0)
+    runs = {
+        "bi": lambda: run_ours("bi_ppo_eta0.3", {**common, "method": "bi", "mechanism": "mar", "eta": 0.3}, args.out),
+        "ppo": lambda: run_ours("oracle_ppo_clean", {**common, "method": "ppo", "eta": 0.0}, args.out),
+        "brax": lambda: run_brax(args.steps, args.num_envs, args.out),
+    }
+    summary = {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "device": jax.devices()[0].device_kind,
+        "jax": jax.__version__,
+        "runs": [],
+    }
+    for name in args.only.split(","):
+        try:
+            result = runs[name]()
+        except Exception as e:  # keep the other runs' results
+            result = {"name": name, "error": f"{type(e).__name__}: {e}"}
+        summary["runs"].append(result)
+        with open(f"{args.out}/summary.json", "w") as f:
+            json.dump(summary, f, indent=2)
+    print(f"\n{summary['device']}, jax {summary['jax']}, {args.steps:,} env steps, {args.num_envs} envs")
+    print(f"{'run':<18}{'steps/s':>12}{'compile s':>11}{'final':>10}{'best':>10}")
+    for r in summary["runs"]:
+        if "error" in r:
+            print(f"{r['name']:<18} ERROR {r['error'][:200]}")
+            continue
+        print(
+            f"{r['name']:<18}{r['steps_per_s']:>12,.0f}{r['compile_s']:>11.1f}{r['final_reward']:>10.1f}"
+            f"{r['best_reward']:>10.1f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
