@@ -57,6 +57,26 @@ def _observed_system(cov: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Ar
     return system, m
 
 
+def _log_density(chol: jax.Array, residual: jax.Array, m: jax.Array) -> jax.Array:
+    """−½ (rᵀ S⁻¹ r + log det S + n log 2π) over the observed block, S = L Lᵀ."""
+    whitened = solve_triangular(chol, residual, lower=True)
+    log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)) * m)
+    return -0.5 * (whitened @ whitened + log_det + jnp.sum(m) * jnp.log(2.0 * jnp.pi))
+
+
+def _condition(mean, cov, obs, mask, noise_cov):
+    """Posterior (μ, Σ) and log N(H x | H μ̃, H (Σ̃ + Σε) Hᵀ) from one Cholesky factor of S."""
+    system, m = _observed_system(cov + noise_cov, mask)
+    chol = jnp.linalg.cholesky(system)
+    innovation = m * (obs - mean)
+    # F = Σ̃ M S⁻¹ M; S⁻¹ M Σ̃ is one Cholesky solve with D right-hand sides.
+    gain = (m[:, None] * cho_solve((chol, True), m[:, None] * cov)).T
+    new_mean = mean + gain @ innovation
+    residual = jnp.eye(mean.shape[-1], dtype=cov.dtype) - gain
+    new_cov = symmetrize(residual @ cov @ residual.T + gain @ noise_cov @ gain.T)
+    return new_mean, new_cov, _log_density(chol, innovation, m)
+
+
 def kalman_update(
     mean: jax.Array, cov: jax.Array, obs: jax.Array, mask: jax.Array, noise_cov: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
@@ -71,15 +91,8 @@ def kalman_update(
       (μ, Σ) with μ = μ̃ + F (x − μ̃), Σ = Σ̃ − F Σ̃, F = Σ̃ Hᵀ [H (Σ̃ + Σε) Hᵀ]⁻¹ H.
       Nothing missing and Σε = 0 gives μ = x, Σ = 0; everything missing gives μ̃, Σ̃.
     """
-    system, m = _observed_system(cov + noise_cov, mask)
-    chol = jnp.linalg.cholesky(system)
-    innovation = m * (obs - mean)
-    # F = Σ̃ M S⁻¹ M; S⁻¹ M Σ̃ is one Cholesky solve with D right-hand sides.
-    gain = (m[:, None] * cho_solve((chol, True), m[:, None] * cov)).T
-    new_mean = mean + gain @ innovation
-    residual = jnp.eye(mean.shape[-1], dtype=cov.dtype) - gain
-    new_cov = residual @ cov @ residual.T + gain @ noise_cov @ gain.T
-    return new_mean, symmetrize(new_cov)
+    new_mean, new_cov, _ = _condition(mean, cov, obs, mask, noise_cov)
+    return new_mean, new_cov
 
 
 def masked_log_likelihood(obs: jax.Array, mask: jax.Array, mean: jax.Array, cov: jax.Array) -> jax.Array:
@@ -90,12 +103,7 @@ def masked_log_likelihood(obs: jax.Array, mask: jax.Array, mean: jax.Array, cov:
     the result is 0.
     """
     system, m = _observed_system(cov, mask)
-    chol = jnp.linalg.cholesky(system)
-    residual = m * (obs - mean)
-    whitened = solve_triangular(chol, residual, lower=True)
-    log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)) * m)
-    num_observed = jnp.sum(m)
-    return -0.5 * (whitened @ whitened + log_det + num_observed * jnp.log(2.0 * jnp.pi))
+    return _log_density(jnp.linalg.cholesky(system), m * (obs - mean), m)
 
 
 def filter_step(
@@ -116,9 +124,9 @@ def filter_step(
     """
     predicted = predict_fn(previous, prev_action)
     prior = jax.tree.map(lambda a, b: jnp.where(is_first, a, b), initial, predicted)
-    log_lik = masked_log_likelihood(obs, mask, prior.mean, prior.cov + noise_cov)
-    posterior = Belief(*kalman_update(prior.mean, prior.cov, obs, mask, noise_cov))
-    return posterior, prior, log_lik
+    # kalman_update and masked_log_likelihood(x, w, μ̃, Σ̃ + Σε) share S: factor it once.
+    new_mean, new_cov, log_lik = _condition(prior.mean, prior.cov, obs, mask, noise_cov)
+    return Belief(new_mean, new_cov), prior, log_lik
 
 
 def filter_sequence(

@@ -62,7 +62,10 @@ class Config:
       hidden_size, share_first_layer, init_log_std (policy's initial log std).
     PPO and the joint objective J = −L_policy + λv·L_value − λp·L_model
       learning_rate, adam_eps, max_grad_norm, gamma, gae_lambda, clip_eps,
-      entropy_coef, value_coef (λv), model_coef (λp), reward_scaling.
+      entropy_coef, value_coef (λv), model_coef (λp), reward_scaling (rewards are
+      multiplied by it), max_grad_norm (``inf`` = no clipping).
+      normalize_rewards: divide rewards by the running std of the discounted return
+        (OpenAI Baselines' VecNormalize, which the paper's PPO used).
       normalize_observations: running mean/std over *observed* entries only.
     Sizes (per seed)
       total_steps: env steps per seed (rounded down to whole updates, at least one).
@@ -103,6 +106,7 @@ class Config:
     value_coef: float = 1.0
     model_coef: float = 1.0
     reward_scaling: float = 1.0
+    normalize_rewards: bool = True
     normalize_observations: bool = True
 
     total_steps: int = 100_000
@@ -165,7 +169,8 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     ),
     # The GPU default: Brax's published Ant sample layout (4096 envs, 327,680 env steps
     # per update in 32 minibatches of 10,240 steps, 4 epochs), with the discount, reward
-    # scaling and entropy bonus of Brax's tuned Ant settings.
+    # scaling (instead of reward normalization), entropy bonus and unclipped gradients of
+    # Brax's tuned Ant settings.
     "gpu": dict(
         episode_length=1000,
         total_steps=50_000_000,
@@ -176,6 +181,8 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         update_epochs=4,
         gamma=0.97,
         reward_scaling=10.0,
+        normalize_rewards=False,
+        max_grad_norm=float("inf"),
         entropy_coef=1e-2,
         log_every=5,
     ),

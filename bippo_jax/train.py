@@ -54,6 +54,8 @@ class TrainState(NamedTuple):
     key: jax.Array
     update: jax.Array  # [] int32, updates done
     last_return: jax.Array  # [] mean return of the latest update in which episodes finished
+    reward_stats: normalization.NormStats  # running variance of the discounted return [1]
+    discounted_return: jax.Array  # [B] running discounted return per env (for reward_stats)
 
 
 class Batch(NamedTuple):
@@ -92,10 +94,10 @@ def make_agent(config: Config, obs_dim: int, action_dim: int) -> Agent:
 
 
 def make_optimizer(config: Config) -> optax.GradientTransformation:
-    return optax.chain(
-        optax.clip_by_global_norm(config.max_grad_norm),
-        optax.adam(config.learning_rate, eps=config.adam_eps),
-    )
+    adam = optax.adam(config.learning_rate, eps=config.adam_eps)
+    if config.max_grad_norm == float("inf"):
+        return adam
+    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
 
 
 def _to_sequences(x: jax.Array) -> jax.Array:
@@ -135,6 +137,25 @@ def minibatch_loss(agent: Agent, config: Config, params, batch: Batch, noise_var
         clip_fraction=clip_fraction,
     )
     return objective, metrics
+
+
+def normalize_rewards(rewards, dones, stats, discounted_return, gamma, clip=10.0):
+    """Scales rewards [T, B] by the running std of the discounted return (Baselines' VecNormalize).
+
+    R_t = γ R_{t−1} + r_t (reset after a done step); r̃_t = clip(r_t / std(R), ±clip).
+    The paper trains on normalized rewards so that J's three terms share one scale.
+    Returns (r̃, updated statistics, R carried into the next rollout).
+    """
+
+    def accumulate(ret, inputs):
+        reward, done = inputs
+        ret = gamma * ret + reward
+        return jnp.where(done, 0.0, ret), ret
+
+    discounted_return, returns = jax.lax.scan(accumulate, discounted_return, (rewards, dones))
+    stats = normalization.update_stats(stats, returns[..., None], jnp.ones(returns.shape + (1,), bool))
+    scaled = jnp.clip(rewards / normalization.std(stats)[0], -clip, clip)
+    return scaled, stats, discounted_return
 
 
 def make_train(
@@ -200,8 +221,16 @@ def make_train(
         def flat_time(x):  # [C, L, B, ...] -> [T, B, ...]
             return x.reshape((config.unroll_length,) + x.shape[2:])
 
+        rewards = flat_time(transitions.reward)
+        dones = flat_time(transitions.termination + transitions.truncation) > 0
+        reward_stats, discounted_return = state.reward_stats, state.discounted_return
+        if config.normalize_rewards:
+            rewards, reward_stats, discounted_return = normalize_rewards(
+                rewards, dones, reward_stats, discounted_return, config.gamma
+            )
+
         advantages, targets = losses.gae(
-            flat_time(transitions.reward),
+            rewards,
             flat_time(transitions.value),
             bootstrap,
             flat_time(transitions.termination),
@@ -257,6 +286,8 @@ def make_train(
             key=key,
             update=update,
             last_return=last_return,
+            reward_stats=reward_stats,
+            discounted_return=discounted_return,
         )
         return new_state, metrics
 
@@ -278,6 +309,8 @@ def make_train(
             key=k_run,
             update=jnp.zeros((), jnp.int32),
             last_return=jnp.zeros((), jnp.float32),
+            reward_stats=normalization.init_stats(1),
+            discounted_return=jnp.zeros((config.num_envs,)),
         )
 
     def train_fn(key: jax.Array, eta: jax.Array | float | None = None, sigma: jax.Array | float | None = None):
