@@ -105,10 +105,13 @@ class Progress:
         self.stream = stream or sys.stdout
         self._buffer: list[Mapping[str, Any]] = []
         self._first: tuple[float, int] | None = None
+        self._arrived = 0.0
 
     def __call__(self, metrics: Mapping[str, Any]) -> None:
         if self._buffer and float(metrics["env_steps"]) != float(self._buffer[0]["env_steps"]):
             self.flush()
+        if not self._buffer:
+            self._arrived = time.perf_counter()  # when this update finished on the device
         self._buffer.append({k: float(np.asarray(v)) for k, v in metrics.items()})
 
     def flush(self) -> None:
@@ -116,7 +119,7 @@ class Progress:
             return
         rows, self._buffer = self._buffer, []
         update = int(round(rows[0]["env_steps"] / self.steps_per_update))
-        now = time.perf_counter()
+        now = self._arrived
         if self._first is None:
             self._first = (now, update)
         if update % self.every and update != self.num_updates:
