@@ -158,7 +158,6 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     "paper": dict(
         episode_length=1000,
         mechanism="mar",
-        eta=0.3,
         total_steps=2_000_000,
         num_envs=8,
         unroll_length=256,
@@ -170,13 +169,17 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     # The GPU default: Brax's published Ant sample layout (4096 envs, 327,680 env steps
     # per update in 32 minibatches of 10,240 steps, 4 epochs), with the discount, reward
     # scaling (instead of reward normalization), entropy bonus and unclipped gradients of
-    # Brax's tuned Ant settings.
+    # Brax's tuned Ant settings. Two departures from the paper's networks, after the
+    # 2026-12-13 Ant runs (experiments/results/NOTES.md) learned ~2x slower than Brax:
+    # separate first layers (a value loss on 10x-scaled rewards would dominate a shared
+    # one) and 16-step sequences, so a minibatch draws from 640 envs' sequences, not 128.
     "gpu": dict(
         episode_length=1000,
         total_steps=50_000_000,
         num_envs=4096,
         unroll_length=80,
-        seq_len=80,
+        seq_len=16,
+        share_first_layer=False,
         num_minibatches=32,
         update_epochs=4,
         gamma=0.97,

@@ -115,3 +115,14 @@ def test_tiny_cli_run_writes_config_metrics_and_params(tmp_path):
         rows = list(csv.DictReader(f))
     assert len(rows) == 4 and float(rows[-1]["env_steps"]) == 1024
     assert (run_dir / "params.msgpack").stat().st_size > 1000
+
+
+def test_readme_documents_every_config_key():
+    import dataclasses
+    import pathlib
+
+    from bippo_jax.config import Config
+
+    readme = (pathlib.Path(__file__).parents[1] / "README.md").read_text()
+    missing = [f.name for f in dataclasses.fields(Config) if f"| `{f.name}` |" not in readme]
+    assert not missing, f"README's config table lacks {missing}"
