@@ -23,8 +23,8 @@ train: $(BIN)/.installed
 	$(BIN)/python -m bippo_jax.train preset=cpu $(ARGS)
 
 lint: $(BIN)/.installed
-	$(BIN)/ruff check bippo_jax tests benchmarks experiments
-	$(BIN)/ruff format --check bippo_jax tests benchmarks experiments
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 test: $(BIN)/.installed lint
 	$(BIN)/python -m pytest -q tests
