@@ -89,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = run_io.metrics_rows(metrics, config.num_seeds, config.seed)
     run_io.write_metrics_csv(f"{run_dir}/metrics.csv", rows)
     bad = run_io.first_nonfinite(metrics)
+    if bad is None and not all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(state.params)):
+        bad = ("parameters", config.num_updates)
     if bad is not None:
         metric, update = bad
         print(

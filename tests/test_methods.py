@@ -107,3 +107,15 @@ def test_oracle_sees_clean_state_and_zero_sees_zero_filled_obs():
         _, out = agent.step(params, agent.initial_state(params), inp, jnp.ones(D))
         np.testing.assert_array_equal(out.imputation.state, want)
         assert isinstance(agent.actor_critic, ActorCritic)
+
+
+def test_uncertainty_features_for_each_belief_features_choice():
+    from bippo_jax.methods.bi import belief_feature_dim, uncertainty_features
+
+    cov = jnp.array([[4.0, 1.0], [1.0, 9.0]])
+    assert uncertainty_features("mean", cov).shape == (0,)
+    np.testing.assert_allclose(uncertainty_features("diag", cov), [2.0, 3.0], rtol=1e-6)
+    chol = np.linalg.cholesky(np.asarray(cov) + 1e-6 * np.eye(2))
+    np.testing.assert_allclose(uncertainty_features("cholesky", cov), chol[np.tril_indices(2)], rtol=1e-5)
+    for kind in ("mean", "diag", "cholesky"):
+        assert uncertainty_features(kind, cov).shape == (belief_feature_dim(kind, 2),)
