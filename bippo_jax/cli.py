@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         "train_s": round(train_s, 2),
         "steps_per_s": round(total_steps / train_s, 1),
         "final_episode_return_per_seed": [round(float(x), 3) for x in final],
-        "best_episode_return": round(float(np.max(metrics["episode_return"])), 3),
+        "best_episode_return": round(run_io.best_episode_return(metrics), 3),
         "device": str(jax.devices()[0].device_kind),
         "jax": jax.__version__,
     }

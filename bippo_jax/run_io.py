@@ -91,6 +91,16 @@ def first_nonfinite(metrics: Mapping[str, np.ndarray]) -> tuple[str, int] | None
     return earliest
 
 
+def best_episode_return(metrics: Mapping[str, np.ndarray]) -> float:
+    """The highest ``episode_return`` over updates after the first finished episode (NaN if none).
+
+    Before any episode ends the metric holds its placeholder 0, which must not count.
+    """
+    returns = np.asarray(metrics["episode_return"])
+    seen = np.cumsum(np.asarray(metrics["episodes"]), axis=-1) > 0
+    return float(np.max(returns[seen])) if seen.any() else math.nan
+
+
 class Progress:
     """Prints one line per ``every`` updates from ``jax.debug.callback`` calls.
 

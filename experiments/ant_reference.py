@@ -37,7 +37,7 @@ def write_curve(path: str, steps, rewards) -> None:
 
 def run_ours(name: str, overrides: dict, out: str) -> dict:
     from bippo_jax.config import make_config
-    from bippo_jax.run_io import Progress
+    from bippo_jax.run_io import Progress, best_episode_return
     from bippo_jax.train import make_train
 
     config = make_config(overrides)
@@ -62,7 +62,7 @@ def run_ours(name: str, overrides: dict, out: str) -> dict:
         "train_s": train_s,
         "steps_per_s": steps / train_s,
         "final_reward": float(metrics["episode_return"][-1]),
-        "best_reward": float(metrics["episode_return"].max()),
+        "best_reward": best_episode_return(metrics),
         "final_imputation_mse": float(metrics["imputation_mse"][-1]),
         "finite": bool(all(np.all(np.isfinite(v)) for v in metrics.values())),
     }
