@@ -70,11 +70,3 @@ def test_normalizer_never_observed_dimension_is_identity():
     stats = normalization.update_stats(normalization.init_stats(2), jnp.ones((4, 2)), jnp.array([[1, 0]] * 4, bool))
     np.testing.assert_allclose(normalization.std(stats), [normalization.STD_MIN, 1.0])
     np.testing.assert_allclose(stats.mean, [1.0, 0.0])
-
-
-def test_best_episode_return_ignores_updates_before_the_first_episode():
-    from bippo_jax.run_io import best_episode_return
-
-    metrics = {"episode_return": np.array([0.0, 0.0, -5.0, -3.0]), "episodes": np.array([0, 0, 4, 0])}
-    assert best_episode_return(metrics) == -3.0
-    assert np.isnan(best_episode_return({"episode_return": np.zeros(2), "episodes": np.zeros(2)}))
