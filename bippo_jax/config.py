@@ -74,6 +74,11 @@ class Config:
         later recurrent methods); divides unroll_length.
       num_minibatches: minibatches per epoch, over the num_envs·unroll_length/seq_len
         sequences. update_epochs: passes over the batch per update.
+    Evaluation during training
+      eval_every: updates between evaluations (0 = none); each runs one full episode in
+        num_eval_envs fresh environments under the same corruption and reports the mean
+        return as the metric ``eval_return`` (carried between evaluations).
+      deterministic_eval: act with the policy mean (else sample, as Brax's default).
     Run
       seed, num_seeds (seeds trained at once with vmap), log_every (updates between
       progress lines), out_dir (run folders go here), preset (where defaults came from).
@@ -115,6 +120,10 @@ class Config:
     seq_len: int = 32
     num_minibatches: int = 4
     update_epochs: int = 4
+
+    eval_every: int = 0
+    num_eval_envs: int = 16
+    deterministic_eval: bool = True
 
     seed: int = 0
     num_seeds: int = 1
@@ -164,6 +173,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         seq_len=64,
         num_minibatches=32,
         update_epochs=10,
+        eval_every=10,
         log_every=20,
     ),
     # The GPU default: Brax's published Ant sample layout (4096 envs, 327,680 env steps
@@ -187,6 +197,8 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         normalize_rewards=False,
         max_grad_norm=float("inf"),
         entropy_coef=1e-2,
+        eval_every=5,
+        num_eval_envs=128,
         log_every=5,
     ),
 }
@@ -295,6 +307,7 @@ def validate(config: Config) -> None:
         "update_epochs",
         "num_seeds",
         "log_every",
+        "num_eval_envs",
     ):
         value = getattr(c, key)
         if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
@@ -311,6 +324,8 @@ def validate(config: Config) -> None:
         value = getattr(c, key)
         if not value >= 0:
             raise ConfigError(f"{key}={value}: must be >= 0")
+    if not isinstance(c.eval_every, int) or c.eval_every < 0:
+        raise ConfigError(f"eval_every={c.eval_every!r}: must be an integer >= 0 (0 = no evaluation)")
     if c.seed < 0:
         raise ConfigError(f"seed={c.seed}: must be >= 0")
     if c.unroll_length % c.seq_len:

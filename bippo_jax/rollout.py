@@ -55,6 +55,7 @@ class Transition(NamedTuple):
     log_prob: jax.Array  # log π_old(a_t | ·)
     value: jax.Array  # V_old
     reward: jax.Array  # r_t · reward_scaling
+    env_reward: jax.Array  # r_t as the task defines it
     termination: jax.Array  # [] float
     truncation: jax.Array  # [] float
     imputation_sq_error: jax.Array  # mean_i (ŝ_t,i − s_t,i)², normalized units
@@ -111,14 +112,31 @@ def reset(env, agent: Agent, params, key, num_envs: int, setting: Corruption) ->
     )
 
 
-def env_step(env, agent: Agent, params, norm, setting: Corruption, reward_scaling: float, carry: EnvCarry, key):
-    """One agent step in every environment. Returns (carry, (Transition [B], EpisodeStats))."""
+def env_step(
+    env,
+    agent: Agent,
+    params,
+    norm,
+    setting: Corruption,
+    reward_scaling: float,
+    carry: EnvCarry,
+    key,
+    deterministic: bool = False,
+):
+    """One agent step in every environment. Returns (carry, (Transition [B], EpisodeStats)).
+
+    ``deterministic`` acts with the policy mean (evaluation) instead of sampling.
+    """
     k_action, k_obs = jax.random.split(key)
     inp = agent_input(carry, norm)
     noise_var = noise_variance(norm, setting.sigma)
     agent_state, out = jax.vmap(agent.step, in_axes=(None, 0, 0, None))(params, carry.agent_state, inp, noise_var)
     dist = policy_distribution(out.loc, out.log_std)
-    action, log_prob = dist.sample_and_log_prob(seed=k_action)
+    if deterministic:
+        action = out.loc
+        log_prob = dist.log_prob(action)
+    else:
+        action, log_prob = dist.sample_and_log_prob(seed=k_action)
     env_action = jnp.clip(action, -1.0, 1.0)
     env_state = env.step(carry.env_state, env_action)
 
@@ -141,6 +159,7 @@ def env_step(env, agent: Agent, params, norm, setting: Corruption, reward_scalin
         log_prob=log_prob,
         value=out.value,
         reward=env_state.reward * reward_scaling,
+        env_reward=env_state.reward,
         termination=termination,
         truncation=truncation,
         imputation_sq_error=jnp.mean((out.imputation.imputed - inp.clean_obs) ** 2, axis=-1),
@@ -195,3 +214,35 @@ def bootstrap_value(agent: Agent, params, norm, setting: Corruption, carry: EnvC
     noise_var = noise_variance(norm, setting.sigma)
     _, out = jax.vmap(agent.step, in_axes=(None, 0, 0, None))(params, carry.agent_state, inp, noise_var)
     return out.value
+
+
+def evaluate(
+    env,
+    agent: Agent,
+    params,
+    norm,
+    setting: Corruption,
+    key,
+    num_envs: int,
+    episode_length: int,
+    deterministic: bool,
+) -> jax.Array:
+    """Mean undiscounted return of one full episode in each of ``num_envs`` fresh environments.
+
+    The same corruption as in training; each environment counts its first episode only (as
+    Brax's evaluator does), so short failed episodes are not over-represented the way they
+    are in the returns of training episodes that happen to finish within an update.
+    """
+    k_reset, k_steps = jax.random.split(key)
+    carry = reset(env, agent, params, k_reset, num_envs, setting)
+
+    def step(state, k):
+        carry, alive, total = state
+        carry, (transition, _) = env_step(env, agent, params, norm, setting, 1.0, carry, k, deterministic)
+        total = total + alive * transition.env_reward
+        alive = alive * (1.0 - (transition.termination + transition.truncation > 0))
+        return (carry, alive, total), None
+
+    init = (carry, jnp.ones((num_envs,)), jnp.zeros((num_envs,)))
+    (_, _, total), _ = jax.lax.scan(step, init, jax.random.split(k_steps, episode_length))
+    return jnp.mean(total)

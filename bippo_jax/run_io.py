@@ -144,6 +144,8 @@ class Progress:
             f"  steps/s {rate:>9,.0f}  return {mean['episode_return']:9.2f}"
             f"  model_nll {mean['model_nll']:8.3f}  imputation_mse {mean['imputation_mse']:.4f}"
         )
+        if "eval_return" in mean:
+            line += f"  eval {mean['eval_return']:9.2f}"
         if math.isfinite(eta_s):
             line += f"  eta {eta_s:5.0f}s"
         print(line, file=self.stream, flush=True)

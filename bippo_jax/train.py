@@ -39,6 +39,7 @@ from bippo_jax.rollout import (
     EnvCarry,
     Transition,
     bootstrap_value,
+    evaluate,
     noise_variance,
     reset,
     rollout,
@@ -54,6 +55,7 @@ class TrainState(NamedTuple):
     key: jax.Array
     update: jax.Array  # [] int32, updates done
     last_return: jax.Array  # [] mean return of the latest update in which episodes finished
+    eval_return: jax.Array  # [] mean return of the latest evaluation (0 before the first)
     reward_stats: normalization.NormStats  # running variance of the discounted return [1]
     discounted_return: jax.Array  # [B] running discounted return per env (for reward_stats)
 
@@ -81,6 +83,11 @@ METRIC_NAMES = (
     "missing_fraction",
     "grad_norm",
 )
+EVAL_METRIC = "eval_return"  # present when config.eval_every > 0
+
+
+def metric_names(config: Config) -> tuple[str, ...]:
+    return METRIC_NAMES + ((EVAL_METRIC,) if config.eval_every > 0 else ())
 
 
 def make_agent(config: Config, obs_dim: int, action_dim: int) -> Agent:
@@ -163,7 +170,7 @@ def make_train(
 ) -> Callable[..., tuple[TrainState, dict[str, jax.Array]]]:
     """Builds ``train_fn(key, eta=None, sigma=None) -> (final TrainState, metrics)``.
 
-    ``metrics`` maps each name in METRIC_NAMES to an array [num_updates]. ``eta`` and
+    ``metrics`` maps each name in ``metric_names(config)`` to an array [num_updates]. ``eta`` and
     ``sigma`` default to the config's values and may be traced (vmapped) arrays.
     ``progress_fn``, if given, is called on the host after every update with that
     update's metrics (numpy scalars; once per vmapped element) through
@@ -202,8 +209,30 @@ def make_train(
         )
         return jax.lax.scan(sgd_step, carry, shuffled)
 
+    names = metric_names(config)
+
+    def maybe_evaluate(state: TrainState, params, norm, update, key):
+        if config.eval_every == 0:
+            return state.eval_return
+        due = (update == 1) | (update % config.eval_every == 0) | (update == config.num_updates)
+        return jax.lax.cond(
+            due,
+            lambda: evaluate(
+                env,
+                agent,
+                params,
+                norm,
+                state.setting,
+                key,
+                config.num_eval_envs,
+                config.episode_length,
+                config.deterministic_eval,
+            ),
+            lambda: state.eval_return,
+        )
+
     def update_step(state: TrainState, _):
-        key, k_rollout, k_epochs = jax.random.split(state.key, 3)
+        key, k_rollout, k_epochs, k_eval = jax.random.split(state.key, 4)
         env_carry, transitions, start_states, episodes = rollout(
             env,
             agent,
@@ -262,6 +291,7 @@ def make_train(
             env_carry = env_carry._replace(agent_state=renormalize(env_carry.agent_state, state.norm, norm))
 
         update = state.update + 1
+        eval_return = maybe_evaluate(state, params, norm, update, k_eval)
         # Episodes end in bursts (all envs start together): between bursts, report the last.
         last_return = jnp.where(
             episodes.count > 0, episodes.return_sum / jnp.maximum(episodes.count, 1.0), state.last_return
@@ -273,8 +303,9 @@ def make_train(
             episodes=episodes.count,
             imputation_mse=jnp.mean(transitions.imputation_sq_error),
             missing_fraction=1.0 - jnp.mean(transitions.inp.mask.astype(jnp.float32)),
+            eval_return=eval_return,
         )
-        metrics = {name: metrics[name] for name in METRIC_NAMES}
+        metrics = {name: metrics[name] for name in names}
         if progress_fn is not None:
             jax.debug.callback(progress_fn, metrics)
         new_state = TrainState(
@@ -286,6 +317,7 @@ def make_train(
             key=key,
             update=update,
             last_return=last_return,
+            eval_return=eval_return,
             reward_stats=reward_stats,
             discounted_return=discounted_return,
         )
@@ -309,6 +341,7 @@ def make_train(
             key=k_run,
             update=jnp.zeros((), jnp.int32),
             last_return=jnp.zeros((), jnp.float32),
+            eval_return=jnp.zeros((), jnp.float32),
             reward_stats=normalization.init_stats(1),
             discounted_return=jnp.zeros((config.num_envs,)),
         )

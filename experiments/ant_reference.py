@@ -9,9 +9,10 @@ curve CSV per run (reward vs env steps), a JSON summary with device, jax version
 configs, and prints a short table last. Each run's results are written as soon as it
 finishes, so a run cut short still leaves the earlier ones.
 
-Rewards are not the same statistic: ours is the mean undiscounted return of the training
-episodes (stochastic policy, corrupted observations for BI-PPO), Brax's is its periodic
-evaluation (128 eval envs, stochastic policy as in its default).
+Rewards are the same statistic for all three: the mean return of one full episode in each
+of 128 fresh evaluation envs with sampled actions (Brax's default evaluator; ours under
+the run's own corruption). Our curves also keep the training-episode return, which
+over-weights short failed episodes and is not comparable to Brax's number.
 """
 
 from __future__ import annotations
@@ -28,11 +29,17 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def write_curve(path: str, steps, rewards) -> None:
+def write_curve(path: str, steps, rewards, train_rewards=None) -> None:
+    """CSV of eval reward vs env steps (plus our training-episode return where we have it)."""
+    columns = [np.asarray(steps).tolist(), np.asarray(rewards).tolist()]
+    header = ["env_steps", "eval_reward"]
+    if train_rewards is not None:
+        columns.append(np.asarray(train_rewards).tolist())
+        header.append("train_episode_return")
     with open(path, "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["env_steps", "episode_reward"])
-        writer.writerows(zip(np.asarray(steps).tolist(), np.asarray(rewards).tolist(), strict=True))
+        writer.writerow(header)
+        writer.writerows(zip(*columns, strict=True))
 
 
 def run_ours(name: str, overrides: dict, out: str) -> dict:
@@ -53,7 +60,7 @@ def run_ours(name: str, overrides: dict, out: str) -> dict:
     train_s = time.perf_counter() - start
     progress.flush()
     steps = config.num_updates * config.steps_per_update
-    write_curve(f"{out}/{name}_curve.csv", metrics["env_steps"], metrics["episode_return"])
+    write_curve(f"{out}/{name}_curve.csv", metrics["env_steps"], metrics["eval_return"], metrics["episode_return"])
     return {
         "name": name,
         "config": config.to_dict(),
@@ -61,8 +68,10 @@ def run_ours(name: str, overrides: dict, out: str) -> dict:
         "compile_s": compile_s,
         "train_s": train_s,
         "steps_per_s": steps / train_s,
-        "final_reward": float(metrics["episode_return"][-1]),
-        "best_reward": best_episode_return(metrics),
+        "final_reward": float(metrics["eval_return"][-1]),
+        "best_reward": float(metrics["eval_return"].max()),
+        "final_train_episode_return": float(metrics["episode_return"][-1]),
+        "best_train_episode_return": best_episode_return(metrics),
         "final_imputation_mse": float(metrics["imputation_mse"][-1]),
         "finite": bool(all(np.all(np.isfinite(v)) for v in metrics.values())),
     }
@@ -129,7 +138,17 @@ def main() -> None:
     parser.add_argument("--only", default="bi,ppo,brax", help="comma-separated subset of bi,ppo,brax")
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
-    common = dict(preset="gpu", env="ant", total_steps=args.steps, num_envs=args.num_envs, sigma=1.0)
+    # Evaluated as Brax evaluates: 128 fresh envs, one full episode each, sampled actions.
+    common = dict(
+        preset="gpu",
+        env="ant",
+        total_steps=args.steps,
+        num_envs=args.num_envs,
+        sigma=1.0,
+        eval_every=3,
+        num_eval_envs=128,
+        deterministic_eval=False,
+    )
     runs = {
         "bi": lambda: run_ours("bi_ppo_eta0.3", {**common, "method": "bi", "mechanism": "mar", "eta": 0.3}, args.out),
         "ppo": lambda: run_ours("oracle_ppo_clean", {**common, "method": "ppo", "eta": 0.0}, args.out),

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from bippo_jax.config import make_config
-from bippo_jax.train import METRIC_NAMES, make_train
+from bippo_jax.train import make_train, metric_names
 
 ETAS = (0.0, 0.3)
 NUM_UPDATES = 30
@@ -32,6 +32,8 @@ def config():
             num_minibatches=4,
             update_epochs=4,
             episode_length=200,
+            eval_every=10,
+            num_eval_envs=8,
         )
     )
 
@@ -44,9 +46,9 @@ def trained(config):
     return state, jax.tree.map(np.asarray, metrics)
 
 
-def test_metrics_have_one_row_per_run_and_update(trained):
+def test_metrics_have_one_row_per_run_and_update(trained, config):
     _, metrics = trained
-    assert set(metrics) == set(METRIC_NAMES)
+    assert set(metrics) == set(metric_names(config)) and "eval_return" in metrics
     for name, value in metrics.items():
         assert value.shape == (len(ETAS), NUM_UPDATES), name
         assert np.all(np.isfinite(value)), name
@@ -88,3 +90,14 @@ def test_final_state_is_batched_per_run_and_finite(trained, config):
     # the two runs were trained from different seeds
     kernel = state.params["actor_critic"]["params"]["torso"]["Dense_0"]["kernel"]
     assert not np.allclose(kernel[0], kernel[1])
+
+
+def test_periodic_evaluation_runs_full_episodes_and_improves(trained):
+    """eval_return: evaluated at updates 1, 10, 20, 30 and carried in between."""
+    _, metrics = trained
+    evals = metrics["eval_return"]
+    np.testing.assert_array_equal(evals[:, 1], evals[:, 0])  # carried, not re-evaluated
+    assert not np.array_equal(evals[:, 9], evals[:, 8])  # re-evaluated at update 10
+    assert np.all(evals[:, -1] > evals[:, 0] + 10), evals
+    assert np.all(evals[:, -1] > 50), evals[:, -1]
+    assert np.all(evals <= 200)  # one episode of at most 200 steps, reward <= 1 per step
