@@ -92,6 +92,14 @@ def agent_input(carry: EnvCarry, norm: normalization.NormStats) -> StepInput:
     )
 
 
+def act(agent: Agent, params, norm, setting: Corruption, carry: EnvCarry):
+    """The agent's step on the pending observation in every env: (input, new agent state, output)."""
+    inp = agent_input(carry, norm)
+    noise_var = noise_variance(norm, setting.sigma)
+    agent_state, out = jax.vmap(agent.step, in_axes=(None, 0, 0, None))(params, carry.agent_state, inp, noise_var)
+    return inp, agent_state, out
+
+
 def reset(env, agent: Agent, params, key, num_envs: int, setting: Corruption) -> EnvCarry:
     k_env, k_obs = jax.random.split(key)
     env_state = env.reset(jax.random.split(k_env, num_envs))
@@ -128,9 +136,7 @@ def env_step(
     ``deterministic`` acts with the policy mean (evaluation) instead of sampling.
     """
     k_action, k_obs = jax.random.split(key)
-    inp = agent_input(carry, norm)
-    noise_var = noise_variance(norm, setting.sigma)
-    agent_state, out = jax.vmap(agent.step, in_axes=(None, 0, 0, None))(params, carry.agent_state, inp, noise_var)
+    inp, agent_state, out = act(agent, params, norm, setting, carry)
     dist = policy_distribution(out.loc, out.log_std)
     if deterministic:
         action = out.loc
@@ -210,9 +216,7 @@ def rollout(
 
 def bootstrap_value(agent: Agent, params, norm, setting: Corruption, carry: EnvCarry) -> jax.Array:
     """V of the pending observation after a segment [B]; the agent state is not advanced."""
-    inp = agent_input(carry, norm)
-    noise_var = noise_variance(norm, setting.sigma)
-    _, out = jax.vmap(agent.step, in_axes=(None, 0, 0, None))(params, carry.agent_state, inp, noise_var)
+    _, _, out = act(agent, params, norm, setting, carry)
     return out.value
 
 
