@@ -11,8 +11,6 @@ Networks know shapes, not tasks. Everything works on one unbatched input.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -139,19 +137,3 @@ class InitialBelief(nn.Module):
         raw_init[diag_index] = np.log(np.expm1(1.0))
         raw = self.param("chol", lambda _key, shape: jnp.asarray(raw_init), (num_tril,))
         return mean, cholesky_from_raw(raw, self.obs_dim, 0.0)
-
-
-def count_params(params) -> int:
-    return int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
-
-
-__all__: Sequence[str] = (
-    "ActorCritic",
-    "TransitionHead",
-    "InitialBelief",
-    "Torso",
-    "Head",
-    "cholesky_from_raw",
-    "fill_lower_triangular",
-    "count_params",
-)

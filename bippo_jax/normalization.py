@@ -53,8 +53,3 @@ def normalize(stats: NormStats, values: jax.Array, mask: jax.Array | None = None
     """(x − mean) / std, with zeros kept in missing slots when a mask is given."""
     z = (values - stats.mean) / std(stats)
     return z if mask is None else jnp.where(mask, z, 0.0)
-
-
-def identity_stats(stats: NormStats) -> NormStats:
-    """Statistics that make ``normalize`` the identity (for ``normalize_observations=false``)."""
-    return NormStats(count=jnp.zeros_like(stats.count), mean=jnp.zeros_like(stats.mean), m2=stats.m2 * 0)

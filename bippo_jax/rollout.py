@@ -54,8 +54,7 @@ class Transition(NamedTuple):
     action: jax.Array  # a_t [A] (unclipped sample)
     log_prob: jax.Array  # log π_old(a_t | ·)
     value: jax.Array  # V_old
-    reward: jax.Array  # r_t · reward_scaling
-    env_reward: jax.Array  # r_t as the task defines it
+    env_reward: jax.Array  # r_t as the task defines it (the trainer scales it for learning)
     termination: jax.Array  # [] float
     truncation: jax.Array  # [] float
     imputation_sq_error: jax.Array  # mean_i (ŝ_t,i − s_t,i)², normalized units
@@ -126,7 +125,6 @@ def env_step(
     params,
     norm,
     setting: Corruption,
-    reward_scaling: float,
     carry: EnvCarry,
     key,
     deterministic: bool = False,
@@ -164,7 +162,6 @@ def env_step(
         action=action,
         log_prob=log_prob,
         value=out.value,
-        reward=env_state.reward * reward_scaling,
         env_reward=env_state.reward,
         termination=termination,
         truncation=truncation,
@@ -189,7 +186,6 @@ def rollout(
     params,
     norm,
     setting: Corruption,
-    reward_scaling: float,
     carry: EnvCarry,
     key,
     num_chunks: int,
@@ -203,7 +199,7 @@ def rollout(
     def chunk(carry, chunk_key):
         start_state = carry.agent_state
         carry, (transitions, stats) = jax.lax.scan(
-            lambda c, k: env_step(env, agent, params, norm, setting, reward_scaling, c, k),
+            lambda c, k: env_step(env, agent, params, norm, setting, c, k),
             carry,
             jax.random.split(chunk_key, seq_len),
         )
@@ -242,7 +238,7 @@ def evaluate(
 
     def step(state, k):
         carry, alive, total = state
-        carry, (transition, _) = env_step(env, agent, params, norm, setting, 1.0, carry, k, deterministic)
+        carry, (transition, _) = env_step(env, agent, params, norm, setting, carry, k, deterministic)
         total = total + alive * transition.env_reward
         alive = alive * (1.0 - (transition.termination + transition.truncation > 0))
         return (carry, alive, total), None

@@ -239,7 +239,6 @@ def make_train(
             state.params,
             state.norm,
             state.setting,
-            config.reward_scaling,
             state.env,
             k_rollout,
             num_chunks,
@@ -250,7 +249,7 @@ def make_train(
         def flat_time(x):  # [C, L, B, ...] -> [T, B, ...]
             return x.reshape((config.unroll_length,) + x.shape[2:])
 
-        rewards = flat_time(transitions.reward)
+        rewards = flat_time(transitions.env_reward) * config.reward_scaling
         dones = flat_time(transitions.termination + transitions.truncation) > 0
         reward_stats, discounted_return = state.reward_stats, state.discounted_return
         if config.normalize_rewards:
