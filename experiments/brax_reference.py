@@ -1,13 +1,22 @@
-"""BI-PPO vs the oracle PPO vs Brax's own PPO on Ant, same budget and env count, one process.
+"""BI-PPO vs the oracle PPO vs Brax's own PPO, same task, budget, env count and sample layout.
 
-    python experiments/ant_reference.py --steps 10000000 --out experiments/results/ant_reference
+    python experiments/brax_reference.py --steps 10000000 --out experiments/results/ant_reference
+    python experiments/brax_reference.py --env hopper --num-envs 64 --brax-unroll-length 10 \
+        --brax-batch-size 64 --brax-num-minibatches 8 --steps 300000 --out /tmp/hopper_reference
 
-Runs, in order: (1) BI-PPO on Ant with the paper's MAR mechanism, η = 0.3, σ = 1;
-(2) our oracle ``ppo`` on clean Ant; (3) ``brax.training.agents.ppo.train`` with Brax's
-published Ant settings and the same num_envs and number of env steps. Writes one learning
-curve CSV per run (reward vs env steps), a JSON summary with device, jax version, date and
-configs, and prints a short table last. Each run's results are written as soon as it
-finishes, so a run cut short still leaves the earlier ones.
+Runs, in order: (1) BI-PPO with the paper's MAR mechanism, η = 0.3, σ = 1; (2) our oracle
+``ppo`` on clean observations; (3) ``brax.training.agents.ppo.train``. The defaults are
+Brax's published Ant settings at 4096 envs. Both trainers get the same samples per update,
+split into the same number of minibatches: Brax collects ``batch_size · num_minibatches``
+sequences of ``unroll_length`` steps per update; ours collects ``num_envs × unroll_length``
+steps, with ``unroll_length = brax_unroll · brax_batch · brax_minibatches / num_envs``, and
+(for the oracle) cuts them into sequences of Brax's unroll length, so a minibatch holds the
+same number of the same kind of sequences. The other PPO settings are our ``gpu`` preset,
+which has Brax's (γ = 0.97, reward scaling 10, entropy 1e-2, 4 epochs, lr 3e-4).
+
+Writes one learning curve CSV per run (reward vs env steps), a JSON summary with device,
+jax version, date and configs, and prints a short table last. Each run's results are
+written as soon as it finishes, so a run cut short still leaves the earlier ones.
 
 Rewards are the same statistic for all three: the mean return of one full episode in each
 of 128 fresh evaluation envs with sampled actions (Brax's default evaluator; ours under
@@ -77,7 +86,7 @@ def run_ours(name: str, overrides: dict, out: str) -> dict:
     }
 
 
-def run_brax(num_steps: int, num_envs: int, out: str) -> dict:
+def run_brax(args: argparse.Namespace) -> dict:
     if not hasattr(jax, "device_put_replicated"):  # brax 0.14.2 calls this removed function
         jax.device_put_replicated = lambda x, devs: jax.tree.map(
             lambda a: jnp.broadcast_to(jnp.asarray(a), (len(devs),) + jnp.shape(a)), x
@@ -86,20 +95,21 @@ def run_brax(num_steps: int, num_envs: int, out: str) -> dict:
     from brax.training.agents.ppo import train as brax_ppo
 
     settings = dict(  # Brax's published Ant settings (brax/training/learner README, mjx)
-        num_timesteps=num_steps,
-        num_evals=10,
+        num_timesteps=args.steps,
+        num_evals=args.brax_num_evals,
         reward_scaling=10,
-        episode_length=1000,
+        episode_length=args.episode_length,
         normalize_observations=True,
         action_repeat=1,
-        unroll_length=5,
-        num_minibatches=32,
+        unroll_length=args.brax_unroll_length,
+        num_minibatches=args.brax_num_minibatches,
         num_updates_per_batch=4,
         discounting=0.97,
         learning_rate=3e-4,
         entropy_cost=1e-2,
-        num_envs=num_envs,
-        batch_size=2048,
+        num_envs=args.num_envs,
+        batch_size=args.brax_batch_size,
+        num_eval_envs=args.num_eval_envs,
         seed=1,
     )
     times, steps, rewards = [], [], []
@@ -110,11 +120,11 @@ def run_brax(num_steps: int, num_envs: int, out: str) -> dict:
         rewards.append(float(metrics["eval/episode_reward"]))
         print(f"brax step {step:>11,}  eval reward {rewards[-1]:9.2f}", flush=True)
 
-    env = envs.get_environment("ant", backend="mjx")
+    env = envs.get_environment(args.env, backend="mjx")
     start = time.perf_counter()
     brax_ppo.train(environment=env, progress_fn=progress, **settings)
     total_s = time.perf_counter() - start
-    write_curve(f"{out}/brax_ppo_curve.csv", steps, rewards)
+    write_curve(f"{args.out}/brax_ppo_curve.csv", steps, rewards)
     # The first progress call comes after compilation and the step-0 evaluation.
     train_s = times[-1] - times[0]
     return {
@@ -132,29 +142,47 @@ def run_brax(num_steps: int, num_envs: int, out: str) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="ant")
     parser.add_argument("--steps", type=int, default=10_000_000)
     parser.add_argument("--num-envs", type=int, default=4096)
+    parser.add_argument("--episode-length", type=int, default=1000)
+    parser.add_argument("--brax-unroll-length", type=int, default=5)
+    parser.add_argument("--brax-batch-size", type=int, default=2048)
+    parser.add_argument("--brax-num-minibatches", type=int, default=32)
+    parser.add_argument("--brax-num-evals", type=int, default=10)
+    parser.add_argument("--eval-every", type=int, default=3, help="our updates between evaluations")
+    parser.add_argument("--num-eval-envs", type=int, default=128)
+    parser.add_argument("--bi-seq-len", type=int, default=16, help="BI-PPO's re-filtered sequence length")
     parser.add_argument("--out", default="experiments/results/ant_reference")
     parser.add_argument("--only", default="bi,ppo,brax", help="comma-separated subset of bi,ppo,brax")
     args = parser.parse_args()
+    brax_steps_per_update = args.brax_unroll_length * args.brax_batch_size * args.brax_num_minibatches
+    if brax_steps_per_update % args.num_envs:
+        parser.error(f"Brax's {brax_steps_per_update} steps per update do not split over {args.num_envs} envs")
     os.makedirs(args.out, exist_ok=True)
-    # Evaluated as Brax evaluates: 128 fresh envs, one full episode each, sampled actions.
+    # Evaluated as Brax evaluates: fresh envs, one full episode each, sampled actions.
     common = dict(
         preset="gpu",
-        env="ant",
+        env=args.env,
+        episode_length=args.episode_length,
         total_steps=args.steps,
         num_envs=args.num_envs,
+        unroll_length=brax_steps_per_update // args.num_envs,
+        num_minibatches=args.brax_num_minibatches,
         sigma=1.0,
-        eval_every=3,
-        num_eval_envs=128,
+        eval_every=args.eval_every,
+        num_eval_envs=args.num_eval_envs,
         deterministic_eval=False,
     )
+    bi = {**common, "method": "bi", "mechanism": "mar", "eta": 0.3, "seq_len": args.bi_seq_len}
+    oracle = {**common, "method": "ppo", "eta": 0.0, "seq_len": args.brax_unroll_length}
     runs = {
-        "bi": lambda: run_ours("bi_ppo_eta0.3", {**common, "method": "bi", "mechanism": "mar", "eta": 0.3}, args.out),
-        "ppo": lambda: run_ours("oracle_ppo_clean", {**common, "method": "ppo", "eta": 0.0}, args.out),
-        "brax": lambda: run_brax(args.steps, args.num_envs, args.out),
+        "bi": lambda: run_ours("bi_ppo_eta0.3", bi, args.out),
+        "ppo": lambda: run_ours("oracle_ppo_clean", oracle, args.out),
+        "brax": lambda: run_brax(args),
     }
     summary = {
+        "env": args.env,
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "device": jax.devices()[0].device_kind,
         "jax": jax.__version__,
@@ -168,7 +196,7 @@ def main() -> None:
         summary["runs"].append(result)
         with open(f"{args.out}/summary.json", "w") as f:
             json.dump(summary, f, indent=2)
-    print(f"\n{summary['device']}, jax {summary['jax']}, {args.steps:,} env steps, {args.num_envs} envs")
+    print(f"\n{summary['device']}, jax {summary['jax']}, {args.env}, {args.steps:,} env steps, {args.num_envs} envs")
     print(f"{'run':<18}{'steps/s':>12}{'compile s':>11}{'final':>10}{'best':>10}")
     for r in summary["runs"]:
         if "error" in r:
