@@ -37,6 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import bippo_jax  # noqa: F401  (first: it sizes XLA's CPU thread pool before JAX starts)
+
 
 def write_curve(path: str, steps, rewards, train_rewards=None) -> None:
     """CSV of eval reward vs env steps (plus our training-episode return where we have it)."""

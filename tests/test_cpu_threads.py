@@ -48,3 +48,10 @@ def test_a_thread_count_the_user_set_is_kept():
         [sys.executable, "-c", code], env=_clean_env(PJRT_NPROC="3"), capture_output=True, text=True, timeout=120
     )
     assert result.stdout.strip() == "3", result.stderr[-2000:]
+
+
+def test_importing_after_jax_started_warns_that_the_setting_does_not_apply():
+    code = "import jax; jax.numpy.ones(1).block_until_ready(); import bippo_jax"
+    result = subprocess.run([sys.executable, "-c", code], env=_clean_env(), capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "RuntimeWarning: bippo_jax was imported after JAX started its backends" in result.stderr
