@@ -155,6 +155,9 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=3, help="our updates between evaluations")
     parser.add_argument("--num-eval-envs", type=int, default=128)
     parser.add_argument("--bi-seq-len", type=int, default=16, help="BI-PPO's re-filtered sequence length")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="extra config override for our runs"
+    )
     parser.add_argument("--out", default="experiments/results/ant_reference")
     parser.add_argument("--only", default="bi,ppo,brax", help="comma-separated subset of bi,ppo,brax")
     args = parser.parse_args()
@@ -176,6 +179,9 @@ def main() -> None:
         num_eval_envs=args.num_eval_envs,
         deterministic_eval=False,
     )
+    from bippo_jax.config import parse_overrides
+
+    common.update(parse_overrides(args.set))
     bi = {**common, "method": "bi", "mechanism": "mar", "eta": 0.3, "seq_len": args.bi_seq_len}
     oracle = {**common, "method": "ppo", "eta": 0.0, "seq_len": args.brax_unroll_length}
     runs = {
