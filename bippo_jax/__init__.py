@@ -27,9 +27,9 @@ if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
 
         if _xla_bridge.backends_are_initialized():
             _warnings.warn(
-                "bippo_jax was imported after JAX started its backends, so PJRT_NPROC=1 (which avoids a "
-                "jaxlib CPU deadlock in batched Cholesky/QR) does not apply; import bippo_jax first or "
-                "set PJRT_NPROC=1 in the environment",
+                f"bippo_jax was imported after JAX started its backends, so {CPU_THREADS_VARIABLE}=1 (which "
+                "avoids a jaxlib CPU deadlock in batched Cholesky/QR) does not apply; import bippo_jax first "
+                f"or set {CPU_THREADS_VARIABLE}=1 in the environment",
                 RuntimeWarning,
                 stacklevel=2,
             )

@@ -37,7 +37,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import bippo_jax  # noqa: F401  (first: it sizes XLA's CPU thread pool before JAX starts)
+# bippo_jax before any JAX computation: its import sizes XLA's CPU thread pool.
+from bippo_jax.config import make_config, parse_overrides
+from bippo_jax.run_io import Progress, best_episode_return
+from bippo_jax.train import make_train
 
 
 def write_curve(path: str, steps, rewards, train_rewards=None) -> None:
@@ -54,10 +57,6 @@ def write_curve(path: str, steps, rewards, train_rewards=None) -> None:
 
 
 def run_ours(name: str, overrides: dict, out: str) -> dict:
-    from bippo_jax.config import make_config
-    from bippo_jax.run_io import Progress, best_episode_return
-    from bippo_jax.train import make_train
-
     config = make_config(overrides)
     progress = Progress(config.num_updates, config.steps_per_update, config.log_every)
     train_fn = make_train(config, progress_fn=progress)
@@ -179,8 +178,6 @@ def main() -> None:
         num_eval_envs=args.num_eval_envs,
         deterministic_eval=False,
     )
-    from bippo_jax.config import parse_overrides
-
     common.update(parse_overrides(args.set))
     bi = {**common, "method": "bi", "mechanism": "mar", "eta": 0.3, "seq_len": args.bi_seq_len}
     oracle = {**common, "method": "ppo", "eta": 0.0, "seq_len": args.brax_unroll_length}
