@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, NamedTuple
 
-import distrax
 import jax
 import jax.numpy as jnp
 
@@ -15,14 +14,9 @@ from bippo_jax.networks import ActorCritic
 
 class AgentOutput(NamedTuple):
     loc: jax.Array  # [A] policy mean
-    log_std: jax.Array  # [A]
+    log_std: jax.Array  # [A] of the Gaussian over the pre-squash action u (see bippo_jax.policy)
     value: jax.Array  # []
     imputation: Imputation
-
-
-def policy_distribution(loc: jax.Array, log_std: jax.Array) -> distrax.Distribution:
-    """π(· | input) = N(loc, diag(exp(log_std))²); actions are clipped to [−1, 1] by the env."""
-    return distrax.MultivariateNormalDiag(loc, jnp.exp(log_std) * jnp.ones_like(loc))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +37,7 @@ class Agent:
             clean_obs=jnp.zeros((self.obs_dim,)),
             prev_action=jnp.zeros((self.action_dim,)),
             is_first=jnp.array(True),
+            key=jax.random.PRNGKey(0),
         )
         zero_layer = lambda s: jnp.zeros((self.actor_critic.hidden,), s.dtype)  # noqa: E731
         shapes = jax.eval_shape(
@@ -51,7 +46,7 @@ class Agent:
             state,
         )
         actor_critic_params = self.actor_critic.init(
-            k_actor_critic, jnp.zeros(shapes.state.shape), jnp.zeros(shapes.extra.shape)
+            k_actor_critic, jnp.zeros(shapes.state.shape[-1:]), jnp.zeros(shapes.extra.shape)
         )
         return {"actor_critic": actor_critic_params, "imputer": imputer_params}
 
@@ -65,7 +60,15 @@ class Agent:
             return self.actor_critic.apply(params["actor_critic"], s, method=ActorCritic.first_layer)
 
         state, imputation = self.imputer.step(params["imputer"], state, inp, noise_var, first_layer)
-        loc, log_std, value = self.actor_critic.apply(params["actor_critic"], imputation.state, imputation.extra)
+
+        def actor_critic(s):
+            return self.actor_critic.apply(params["actor_critic"], s, imputation.extra)
+
+        if imputation.state.ndim == 1:
+            loc, log_std, value = actor_critic(imputation.state)
+        else:  # K imputations (BMI): act on the average of the K action means (and values)
+            locs, log_stds, values = jax.vmap(actor_critic)(imputation.state)
+            loc, log_std, value = locs.mean(0), log_stds.mean(0), values.mean(0)
         return state, AgentOutput(loc, log_std, value, imputation)
 
     def unroll(self, params, state, inputs: StepInput, noise_var: jax.Array) -> tuple[Any, AgentOutput]:

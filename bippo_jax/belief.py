@@ -64,8 +64,11 @@ def _log_density(chol: jax.Array, residual: jax.Array, m: jax.Array) -> jax.Arra
     return -0.5 * (whitened @ whitened + log_det + jnp.sum(m) * jnp.log(2.0 * jnp.pi))
 
 
-def _condition(mean, cov, obs, mask, noise_cov):
-    """Posterior (μ, Σ) and log N(H x | H μ̃, H (Σ̃ + Σε) Hᵀ) from one Cholesky factor of S."""
+def condition(mean, cov, obs, mask, noise_cov):
+    """``kalman_update`` and ``masked_log_likelihood(obs, mask, mean, cov + noise_cov)`` at once.
+
+    Returns (μ, Σ, log N(H x | H μ̃, H (Σ̃ + Σε) Hᵀ)), sharing one Cholesky factor of S.
+    """
     system, m = _observed_system(cov + noise_cov, mask)
     chol = jnp.linalg.cholesky(system)
     innovation = m * (obs - mean)
@@ -91,7 +94,7 @@ def kalman_update(
       (μ, Σ) with μ = μ̃ + F (x − μ̃), Σ = Σ̃ − F Σ̃, F = Σ̃ Hᵀ [H (Σ̃ + Σε) Hᵀ]⁻¹ H.
       Nothing missing and Σε = 0 gives μ = x, Σ = 0; everything missing gives μ̃, Σ̃.
     """
-    new_mean, new_cov, _ = _condition(mean, cov, obs, mask, noise_cov)
+    new_mean, new_cov, _ = condition(mean, cov, obs, mask, noise_cov)
     return new_mean, new_cov
 
 
@@ -125,7 +128,7 @@ def filter_step(
     predicted = predict_fn(previous, prev_action)
     prior = jax.tree.map(lambda a, b: jnp.where(is_first, a, b), initial, predicted)
     # kalman_update and masked_log_likelihood(x, w, μ̃, Σ̃ + Σε) share S: factor it once.
-    new_mean, new_cov, log_lik = _condition(prior.mean, prior.cov, obs, mask, noise_cov)
+    new_mean, new_cov, log_lik = condition(prior.mean, prior.cov, obs, mask, noise_cov)
     return Belief(new_mean, new_cov), prior, log_lik
 
 

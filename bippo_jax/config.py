@@ -27,11 +27,12 @@ ENV_NAMES = (
     "inverted_double_pendulum",
     "humanoid",
 )
-METHOD_NAMES = ("bi", "ppo", "zero")
+METHOD_NAMES = ("bi", "ppo", "zero", "fa", "bmi", "ei", "dr", "adr")
 MECHANISMS = ("mcar", "mar")
 BELIEF_FEATURES = ("mean", "diag", "cholesky")
 BACKENDS = ("auto", "mjx", "generalized", "positional", "spring")
 PRESETS = ("auto", "cpu", "paper", "gpu")
+POLICIES = ("gaussian", "tanh_gaussian")  # bippo_jax.policy.POLICIES (config imports no JAX)
 
 
 class ConfigError(ValueError):
@@ -52,14 +53,23 @@ class Config:
       eta: missing ratio η ∈ [0, 1). sigma: noise factor σ ≥ 0.
     Method
       method: ``bi`` (BI-PPO), ``ppo`` (oracle on clean observations), ``zero``
-        (PPO on the zero-filled corrupted observation).
+        (PPO on the zero-filled corrupted observation), and the paper's baselines
+        ``fa`` (fill adjacent: last observed value), ``bmi`` (Bayesian multiple
+        imputation from a static Gaussian), ``ei`` (exception imputation: a learned
+        deterministic predictor), ``dr`` (LSTM PPO on x and w), ``adr`` (LSTM PPO on x,
+        w and the previous action); see ``bippo_jax.methods``.
       belief_features: how the belief enters policy and value: ``mean`` (μ only),
         ``diag`` (μ and the standard deviations √diag Σ), ``cholesky`` (μ and the
         lower-triangular Cholesky factor of Σ).
       min_std: floor on the diagonal of the transition network's Cholesky factor G,
         in normalized units, so that f^Σ stays positive definite.
+      num_imputations: K, the imputations BMI draws per step (actions averaged).
+      lstm_size: LSTM units of ``dr`` and ``adr``.
     Networks (paper: two hidden layers of 64 sharing the first layer)
-      hidden_size, share_first_layer, init_log_std (policy's initial log std).
+      hidden_size, share_first_layer, init_log_std (initial log std of ``gaussian``).
+      policy: ``gaussian`` (state-independent std, actions clipped to [−1, 1]: the
+        paper's Baselines PPO) or ``tanh_gaussian`` (state-dependent std, tanh-squashed
+        actions: Brax's PPO); see ``bippo_jax.policy``.
     PPO and the joint objective J = −L_policy + λv·L_value − λp·L_model
       learning_rate, adam_eps, max_grad_norm, gamma, gae_lambda, clip_eps,
       entropy_coef, value_coef (λv), model_coef (λp), reward_scaling (rewards are
@@ -96,10 +106,13 @@ class Config:
     method: str = "bi"
     belief_features: str = "diag"
     min_std: float = 1e-3
+    num_imputations: int = 5
+    lstm_size: int = 64
 
     hidden_size: int = 64
     share_first_layer: bool = True
     init_log_std: float = -0.5
+    policy: str = "gaussian"
 
     learning_rate: float = 3e-4
     adam_eps: float = 1e-5
@@ -288,6 +301,7 @@ def validate(config: Config) -> None:
     _choice("method", c.method, METHOD_NAMES)
     _choice("mechanism", c.mechanism, MECHANISMS)
     _choice("belief_features", c.belief_features, BELIEF_FEATURES)
+    _choice("policy", c.policy, POLICIES)
     _choice("backend", c.backend, BACKENDS)
     if c.env == "swimmer" and c.resolved_backend == "mjx":
         raise ConfigError("backend='mjx' has no swimmer in Brax; use backend=generalized")
@@ -308,6 +322,8 @@ def validate(config: Config) -> None:
         "num_seeds",
         "log_every",
         "num_eval_envs",
+        "num_imputations",
+        "lstm_size",
     ):
         value = getattr(c, key)
         if not isinstance(value, int) or isinstance(value, bool) or value <= 0:

@@ -16,6 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bippo_jax.policy import log_std_from_raw
+
 
 def _dense(features: int, scale: float, name: str | None = None) -> nn.Dense:
     return nn.Dense(features, kernel_init=nn.initializers.orthogonal(scale), name=name)
@@ -69,33 +71,41 @@ def cholesky_from_raw(raw: jax.Array, dim: int, min_std: float) -> jax.Array:
 
 
 class ActorCritic(nn.Module):
-    """Gaussian policy π(a | s, extra) = N(loc, diag(exp(log_std))²) and value V(s, extra).
+    """Gaussian policy over u, N(loc, diag(exp(log_std))²), and value V(s, extra).
 
     ``share_first_layer``: one Torso feeds both heads (the paper); otherwise each head has
-    its own. The log standard deviation is a state-independent parameter (as in PPO's
-    reference implementation).
+    its own. ``policy`` (see ``bippo_jax.policy``): ``gaussian`` has a state-independent
+    log standard deviation parameter (as in PPO's reference implementation), initialized
+    to ``init_log_std``; ``tanh_gaussian`` has the policy head output it too (Brax's PPO).
     """
 
     action_dim: int
     hidden: int = 64
     share_first_layer: bool = True
     init_log_std: float = -0.5
+    policy: str = "gaussian"
 
     def setup(self):
         self.torso = Torso(self.hidden)
         if not self.share_first_layer:
             self.value_torso = Torso(self.hidden)
-        self.policy_head = Head(self.hidden, self.action_dim, 0.01)
+        state_dependent = self.policy == "tanh_gaussian"
+        self.policy_head = Head(self.hidden, self.action_dim * (2 if state_dependent else 1), 0.01)
         self.value_head = Head(self.hidden, 1, 1.0)
-        self.log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,))
+        if not state_dependent:
+            self.log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,))
 
     def __call__(self, state: jax.Array, extra: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """Returns (loc [A], log_std [A], value [])."""
         feature = self.torso(state)
         value_feature = feature if self.share_first_layer else self.value_torso(state)
-        loc = self.policy_head(feature, extra)
+        out = self.policy_head(feature, extra)
+        if self.policy == "tanh_gaussian":
+            loc, log_std = out[: self.action_dim], log_std_from_raw(out[self.action_dim :])
+        else:
+            loc, log_std = out, self.log_std
         value = self.value_head(value_feature, extra)[..., 0]
-        return loc, self.log_std, value
+        return loc, log_std, value
 
     def first_layer(self, state: jax.Array) -> jax.Array:
         """The shared first-layer feature (used by a transition network that shares it)."""
@@ -137,3 +147,33 @@ class InitialBelief(nn.Module):
         raw_init[diag_index] = np.log(np.expm1(1.0))
         raw = self.param("chol", lambda _key, shape: jnp.asarray(raw_init), (num_tril,))
         return mean, cholesky_from_raw(raw, self.obs_dim, 0.0)
+
+
+class StatePredictor(nn.Module):
+    """Exception imputation's deterministic transition: ŝ_t = ŝ_{t−1} + Δ(ŝ_{t−1}, a_{t−1}).
+
+    Two hidden layers of ``hidden`` units (tanh), the action joining at the second, as in
+    the transition network; no covariance: the prediction is a point estimate.
+    """
+
+    obs_dim: int
+    hidden: int = 64
+
+    @nn.compact
+    def __call__(self, state: jax.Array, action: jax.Array) -> jax.Array:
+        feature = Torso(self.hidden)(state)
+        return state + Head(self.hidden, self.obs_dim, 0.01)(feature, action)
+
+
+class RecurrentCore(nn.Module):
+    """An LSTM cell over one step's input: (c, h), x -> (c', h'), h' (the DRQN-style memory)."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, carry: tuple[jax.Array, jax.Array], inputs: jax.Array):
+        return nn.OptimizedLSTMCell(self.features, name="lstm")(carry, inputs)
+
+    def zero_carry(self) -> tuple[jax.Array, jax.Array]:
+        zeros = jnp.zeros((self.features,))
+        return zeros, zeros

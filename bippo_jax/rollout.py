@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from bippo_jax import corruption, normalization
-from bippo_jax.agent import Agent, policy_distribution
+from bippo_jax import corruption, normalization, policy
+from bippo_jax.agent import Agent
 from bippo_jax.methods.base import StepInput
 
 
@@ -51,7 +51,7 @@ class Transition(NamedTuple):
     inp: StepInput  # normalized, as the agent saw it
     raw_obs: jax.Array  # x_t [D], for the normalizer
     raw_clean: jax.Array  # s_t [D], for the oracle's normalizer
-    action: jax.Array  # a_t [A] (unclipped sample)
+    action: jax.Array  # u_t [A]: the sample before clip/tanh (bippo_jax.policy)
     log_prob: jax.Array  # log π_old(a_t | ·)
     value: jax.Array  # V_old
     env_reward: jax.Array  # r_t as the task defines it (the trainer scales it for learning)
@@ -81,19 +81,20 @@ def draw_observation(key, clean_obs, prev_obs, prev_action, setting: Corruption)
     return jax.vmap(one)(keys, clean_obs, prev_obs, prev_action)
 
 
-def agent_input(carry: EnvCarry, norm: normalization.NormStats) -> StepInput:
+def agent_input(carry: EnvCarry, norm: normalization.NormStats, key: jax.Array) -> StepInput:
     return StepInput(
         obs=normalization.normalize(norm, carry.raw_obs, carry.mask),
         mask=carry.mask,
         clean_obs=normalization.normalize(norm, carry.raw_clean),
         prev_action=carry.prev_action,
         is_first=carry.is_first,
+        key=jax.random.split(key, carry.mask.shape[0]),
     )
 
 
-def act(agent: Agent, params, norm, setting: Corruption, carry: EnvCarry):
+def act(agent: Agent, params, norm, setting: Corruption, carry: EnvCarry, key: jax.Array):
     """The agent's step on the pending observation in every env: (input, new agent state, output)."""
-    inp = agent_input(carry, norm)
+    inp = agent_input(carry, norm, key)
     noise_var = noise_variance(norm, setting.sigma)
     agent_state, out = jax.vmap(agent.step, in_axes=(None, 0, 0, None))(params, carry.agent_state, inp, noise_var)
     return inp, agent_state, out
@@ -133,15 +134,15 @@ def env_step(
 
     ``deterministic`` acts with the policy mean (evaluation) instead of sampling.
     """
-    k_action, k_obs = jax.random.split(key)
-    inp, agent_state, out = act(agent, params, norm, setting, carry)
-    dist = policy_distribution(out.loc, out.log_std)
+    k_action, k_obs, k_agent = jax.random.split(key, 3)
+    inp, agent_state, out = act(agent, params, norm, setting, carry, k_agent)
+    dist = policy.distribution(out.loc, out.log_std)
     if deterministic:
         action = out.loc
         log_prob = dist.log_prob(action)
     else:
         action, log_prob = dist.sample_and_log_prob(seed=k_action)
-    env_action = jnp.clip(action, -1.0, 1.0)
+    env_action = policy.env_action(agent.actor_critic.policy, action)
     env_state = env.step(carry.env_state, env_action)
 
     done = env_state.done.astype(bool)
@@ -210,9 +211,9 @@ def rollout(
     return carry, transitions, start_states, totals
 
 
-def bootstrap_value(agent: Agent, params, norm, setting: Corruption, carry: EnvCarry) -> jax.Array:
+def bootstrap_value(agent: Agent, params, norm, setting: Corruption, carry: EnvCarry, key: jax.Array) -> jax.Array:
     """V of the pending observation after a segment [B]; the agent state is not advanced."""
-    _, _, out = act(agent, params, norm, setting, carry)
+    _, _, out = act(agent, params, norm, setting, carry, key)
     return out.value
 
 

@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from bippo_jax import corruption, losses, normalization
-from bippo_jax.agent import Agent, policy_distribution
+from bippo_jax import corruption, losses, normalization, policy
+from bippo_jax.agent import Agent
 from bippo_jax.config import Config, validate
 from bippo_jax.envs import make_env
 from bippo_jax.methods import make_imputer
@@ -96,6 +96,7 @@ def make_agent(config: Config, obs_dim: int, action_dim: int) -> Agent:
         hidden=config.hidden_size,
         share_first_layer=config.share_first_layer,
         init_log_std=config.init_log_std,
+        policy=config.policy,
     )
     return Agent(imputer=make_imputer(config), actor_critic=actor_critic, obs_dim=obs_dim, action_dim=action_dim)
 
@@ -113,13 +114,12 @@ def _to_sequences(x: jax.Array) -> jax.Array:
     return x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])
 
 
-def minibatch_loss(agent: Agent, config: Config, params, batch: Batch, noise_var: jax.Array):
-    """J on one minibatch of sequences; returns (J, metrics)."""
+def minibatch_loss(agent: Agent, config: Config, params, batch: Batch, noise_var: jax.Array, key: jax.Array):
+    """J on one minibatch of sequences; returns (J, metrics). ``key`` draws the entropy estimate."""
     t = batch.transitions
     _, out = jax.vmap(agent.unroll, in_axes=(None, 0, 0, None))(params, batch.start_state, t.inp, noise_var)
-    dist = policy_distribution(out.loc, out.log_std)
-    log_prob = dist.log_prob(t.action)
-    entropy = dist.entropy().mean()
+    log_prob = policy.distribution(out.loc, out.log_std).log_prob(t.action)
+    entropy = policy.entropy(config.policy, out.loc, out.log_std, key).mean()
     advantages = losses.normalize_advantages(batch.advantages)
     policy_objective, approx_kl, clip_fraction = losses.clipped_surrogate(
         log_prob, t.log_prob, advantages, config.clip_eps
@@ -194,20 +194,22 @@ def make_train(
             return normalization.update_stats(norm, transitions.raw_clean, jnp.ones_like(transitions.inp.mask))
         return normalization.update_stats(norm, transitions.raw_obs, transitions.inp.mask)
 
-    def sgd_step(carry, minibatch: Batch):
+    def sgd_step(carry, inputs):
+        minibatch, key = inputs
         params, opt_state, noise_var = carry
-        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, minibatch, noise_var)
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, minibatch, noise_var, key)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         metrics["grad_norm"] = optax.global_norm(grads)
         return (params, opt_state, noise_var), metrics
 
     def epoch(carry, key, batch: Batch):
-        permutation = jax.random.permutation(key, num_sequences)
+        k_permutation, k_minibatches = jax.random.split(key)
+        permutation = jax.random.permutation(k_permutation, num_sequences)
         shuffled = jax.tree.map(
             lambda x: x[permutation].reshape((config.num_minibatches, minibatch_size) + x.shape[1:]), batch
         )
-        return jax.lax.scan(sgd_step, carry, shuffled)
+        return jax.lax.scan(sgd_step, carry, (shuffled, jax.random.split(k_minibatches, config.num_minibatches)))
 
     names = metric_names(config)
 
@@ -232,7 +234,7 @@ def make_train(
         )
 
     def update_step(state: TrainState, _):
-        key, k_rollout, k_epochs, k_eval = jax.random.split(state.key, 4)
+        key, k_rollout, k_epochs, k_eval, k_bootstrap = jax.random.split(state.key, 5)
         env_carry, transitions, start_states, episodes = rollout(
             env,
             agent,
@@ -244,7 +246,7 @@ def make_train(
             num_chunks,
             config.seq_len,
         )
-        bootstrap = bootstrap_value(agent, state.params, state.norm, state.setting, env_carry)
+        bootstrap = bootstrap_value(agent, state.params, state.norm, state.setting, env_carry, k_bootstrap)
 
         def flat_time(x):  # [C, L, B, ...] -> [T, B, ...]
             return x.reshape((config.unroll_length,) + x.shape[2:])

@@ -29,10 +29,15 @@ class StepInput(NamedTuple):
     clean_obs: jax.Array  # s_t [D]: the clean state; only the oracle `ppo` may read it
     prev_action: jax.Array  # a_{t−1} [A]; zeros at an episode's first step
     is_first: jax.Array  # [] bool: x_t is the first observation of an episode
+    # [2] uint32 PRNG key of this env and step, for methods that draw (BMI's imputations).
+    # It is stored with the transition, so the update re-draws exactly what the rollout drew.
+    key: jax.Array | None = None
 
 
 class Imputation(NamedTuple):
-    state: jax.Array  # [S] input of the shared first layer
+    # [S] input of the shared first layer, or [K, S] for K imputations (BMI): the agent then
+    # runs the actor-critic on each and acts on the average of the K action means and values.
+    state: jax.Array
     extra: jax.Array  # [E] extra input of the policy and value heads (may be empty)
     imputed: jax.Array  # [D] the method's estimate of s_t (for the imputation MSE)
     loss: jax.Array  # [] this step's own loss term (0 for methods without one)
