@@ -1,7 +1,7 @@
 """BI-PPO vs the oracle PPO vs Brax's own PPO, same task, budget, env count and sample layout.
 
-    python experiments/brax_reference.py --steps 10000000 --out experiments/results/ant_reference
-    python experiments/brax_reference.py --env hopper --num-envs 64 --brax-unroll-length 10 \
+    python -m experiments.brax_reference --steps 10000000 --out experiments/results/ant_reference
+    python -m experiments.brax_reference --env hopper --num-envs 64 --brax-unroll-length 10 \
         --brax-batch-size 64 --brax-num-minibatches 8 --steps 300000 --out /tmp/hopper_reference
 
 Runs, in order: (1) BI-PPO with the paper's MAR mechanism, η = 0.3, σ = 1; (2) our oracle
@@ -22,6 +22,12 @@ Rewards are the same statistic for all three: the mean return of one full episod
 of 128 fresh evaluation envs with sampled actions (Brax's default evaluator; ours under
 the run's own corruption). Our curves also keep the training-episode return, which
 over-weights short failed episodes and is not comparable to Brax's number.
+
+Steps/s: ours = all env steps / the compiled call's wall time (evaluations included);
+Brax's = steps of its epochs after the first / their training wall time (no compilation,
+no evaluation; ``steps_per_s_with_eval`` includes evaluations): see ``benchmarks/brax_ppo.py``.
+Run from the repository root (``python -m``, or with the root on PYTHONPATH): the Brax
+runner lives in ``benchmarks/``.
 """
 
 from __future__ import annotations
@@ -34,10 +40,10 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 # bippo_jax before any JAX computation: its import sizes XLA's CPU thread pool.
+from benchmarks import brax_ppo
 from bippo_jax.config import make_config, parse_overrides
 from bippo_jax.run_io import Progress, best_episode_return
 from bippo_jax.train import make_train
@@ -88,57 +94,24 @@ def run_ours(name: str, overrides: dict, out: str) -> dict:
 
 
 def run_brax(args: argparse.Namespace) -> dict:
-    if not hasattr(jax, "device_put_replicated"):  # brax 0.14.2 calls this removed function
-        jax.device_put_replicated = lambda x, devs: jax.tree.map(
-            lambda a: jnp.broadcast_to(jnp.asarray(a), (len(devs),) + jnp.shape(a)), x
-        )
-    from brax import envs
-    from brax.training.agents.ppo import train as brax_ppo
-
-    settings = dict(  # Brax's published Ant settings (brax/training/learner README, mjx)
-        num_timesteps=args.steps,
-        num_evals=args.brax_num_evals,
-        reward_scaling=10,
-        episode_length=args.episode_length,
-        normalize_observations=True,
-        action_repeat=1,
-        unroll_length=args.brax_unroll_length,
-        num_minibatches=args.brax_num_minibatches,
-        num_updates_per_batch=4,
-        discounting=0.97,
-        learning_rate=3e-4,
-        entropy_cost=1e-2,
-        num_envs=args.num_envs,
-        batch_size=args.brax_batch_size,
-        num_eval_envs=args.num_eval_envs,
-        seed=1,
-    )
-    times, steps, rewards = [], [], []
+    settings = {
+        **brax_ppo.PUBLISHED_ANT,
+        "num_timesteps": args.steps,
+        "num_evals": args.brax_num_evals,
+        "episode_length": args.episode_length,
+        "unroll_length": args.brax_unroll_length,
+        "num_minibatches": args.brax_num_minibatches,
+        "num_envs": args.num_envs,
+        "batch_size": args.brax_batch_size,
+        "num_eval_envs": args.num_eval_envs,
+    }
 
     def progress(step, metrics):
-        times.append(time.perf_counter())
-        steps.append(int(step))
-        rewards.append(float(metrics["eval/episode_reward"]))
-        print(f"brax step {step:>11,}  eval reward {rewards[-1]:9.2f}", flush=True)
+        print(f"brax step {step:>11,}  eval reward {float(metrics['eval/episode_reward']):9.2f}", flush=True)
 
-    env = envs.get_environment(args.env, backend="mjx")
-    start = time.perf_counter()
-    brax_ppo.train(environment=env, progress_fn=progress, **settings)
-    total_s = time.perf_counter() - start
-    write_curve(f"{args.out}/brax_ppo_curve.csv", steps, rewards)
-    # The first progress call comes after compilation and the step-0 evaluation.
-    train_s = times[-1] - times[0]
-    return {
-        "name": "brax_ppo",
-        "config": settings,
-        "env_steps": steps[-1],
-        "compile_s": times[0] - start,
-        "train_s": train_s,
-        "total_s": total_s,
-        "steps_per_s": (steps[-1] - steps[0]) / train_s,
-        "final_reward": rewards[-1],
-        "best_reward": max(rewards),
-    }
+    result = brax_ppo.train(args.env, settings, run_evals=True, on_progress=progress)
+    write_curve(f"{args.out}/brax_ppo_curve.csv", result.pop("curve_steps"), result.pop("curve_rewards"))
+    return result
 
 
 def main() -> None:

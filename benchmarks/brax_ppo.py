@@ -1,0 +1,124 @@
+"""Brax's own PPO (``brax.training.agents.ppo.train``) as the reference trainer of the benchmarks.
+
+Shared by ``benchmarks/throughput.py`` (its Brax row) and ``experiments/brax_reference.py``
+(reward curves). Not part of the library: SPEC.md keeps Brax's trainer out of ``bippo_jax``.
+
+brax 0.14.2 calls ``jax.device_put_replicated``, which jax >= 0.10 removed;
+``install_compat_shim`` puts back a one-host equivalent (stack a leading device axis) where
+the attribute is missing.
+
+Timing. Brax compiles its training epoch inside its first calls, so the wall time between
+progress callbacks mixes compilation, training and evaluation. Under jax 0.10.2 (CPU) the
+pmapped epoch is compiled twice, on the first and the second call, with identical
+signatures (seen with ``jax_log_compiles``); a persistent compilation cache turns the
+second into a cache hit. ``train`` therefore treats the first two epochs as warm-up and
+uses Brax's own per-epoch ``training/walltime`` (the epoch call alone, blocked until
+ready, without evaluation):
+
+- ``steps_per_s``: env steps of the epochs after the first two / their training wall time
+  (no compilation, no evaluation);
+- ``compile_s``: the first two epochs' wall time minus what their steps take at that rate
+  (the training epoch's compilation; the evaluator's is not included);
+- ``steps_per_s_with_eval``: the same steps / host wall time between the callbacks that
+  follow the second and the last epoch (includes evaluations, if any).
+
+Before 2026-12-14, ``experiments/brax_reference.py`` divided by the time from the step-0
+callback to the last one, which includes the first epochs' compilation.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from bippo_jax.envs import default_backend
+
+WARMUP_EPOCHS = 2  # Brax's epochs that include compilation (see above)
+
+# Brax's published Ant settings (brax/training/learner README, mjx) at 4096 envs.
+PUBLISHED_ANT = dict(
+    reward_scaling=10,
+    episode_length=1000,
+    normalize_observations=True,
+    action_repeat=1,
+    unroll_length=5,
+    num_minibatches=32,
+    num_updates_per_batch=4,
+    discounting=0.97,
+    learning_rate=3e-4,
+    entropy_cost=1e-2,
+    num_envs=4096,
+    batch_size=2048,
+    num_eval_envs=128,
+    seed=1,
+)
+
+
+def install_compat_shim() -> None:
+    """Adds ``jax.device_put_replicated`` (removed in jax 0.10) for brax 0.14.2, if missing."""
+    if not hasattr(jax, "device_put_replicated"):
+        jax.device_put_replicated = lambda x, devs: jax.tree.map(
+            lambda a: jnp.broadcast_to(jnp.asarray(a), (len(devs),) + jnp.shape(a)), x
+        )
+
+
+def train(
+    env_name: str,
+    settings: dict[str, Any],
+    run_evals: bool = True,
+    on_progress: Callable[[int, dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Runs ``brax.training.agents.ppo.train(**settings)`` on ``env_name`` and times it.
+
+    ``settings`` must hold ``num_timesteps`` and ``num_evals`` (at least 4, so that at least
+    one training epoch follows the two that compile). With ``run_evals=False`` Brax skips
+    its evaluations and the callbacks carry training metrics only. Returns a dict with the
+    timings described in the module docstring and, with evaluations, the eval reward curve
+    (``curve_steps``, ``curve_rewards``).
+    """
+    if settings["num_evals"] < WARMUP_EPOCHS + 2:
+        raise ValueError(f"num_evals must be >= {WARMUP_EPOCHS + 2}: the first {WARMUP_EPOCHS} epochs compile")
+    install_compat_shim()
+    from brax import envs
+    from brax.training.agents.ppo import train as brax_ppo
+
+    times, steps, walltimes, rewards = [], [], [], []
+
+    def progress(step, metrics):
+        times.append(time.perf_counter())
+        steps.append(int(step))
+        walltimes.append(float(metrics.get("training/walltime", 0.0)))
+        if "eval/episode_reward" in metrics:
+            rewards.append(float(metrics["eval/episode_reward"]))
+        if on_progress is not None:
+            on_progress(int(step), metrics)
+
+    env = envs.get_environment(env_name, backend=default_backend(env_name))
+    start = time.perf_counter()
+    brax_ppo.train(environment=env, progress_fn=progress, run_evals=run_evals, **settings)
+    total_s = time.perf_counter() - start
+
+    # With evaluations, Brax reports step 0 before training; drop it for the epoch timings.
+    first = 1 if run_evals else 0
+    epoch_steps, epoch_wall, epoch_times = steps[first:], walltimes[first:], times[first:]
+    warm = WARMUP_EPOCHS - 1  # index of the last warm-up epoch
+    measured = epoch_steps[-1] - epoch_steps[warm]
+    steps_per_s = measured / (epoch_wall[-1] - epoch_wall[warm])
+    result = {
+        "name": "brax_ppo",
+        "config": {**settings, "env": env_name, "run_evals": run_evals},
+        "env_steps": epoch_steps[-1],
+        "measured_env_steps": measured,
+        "steps_per_s": steps_per_s,
+        "compile_s": epoch_wall[warm] - epoch_steps[warm] / steps_per_s,
+        "steps_per_s_with_eval": measured / (epoch_times[-1] - epoch_times[warm]),
+        "epoch_walltimes_s": [b - a for a, b in zip([0.0, *epoch_wall[:-1]], epoch_wall, strict=True)],
+        "total_s": total_s,
+    }
+    if rewards:
+        result.update(curve_steps=steps, curve_rewards=rewards, final_reward=rewards[-1], best_reward=max(rewards))
+    return result
