@@ -116,14 +116,21 @@ def plot(suite: str, meta: dict[str, Any], rows: list[dict[str, Any]], path: str
 
     rows = [r for r in rows if r["steps_per_s"] and math.isfinite(r["steps_per_s"])]
     groups = [[r for r in rows if r["kind"] != "filter"], [r for r in rows if r["kind"] == "filter"]]
-    groups = [g for g in groups if g]
+    groups = [g for g in groups[: 1 if suite == "headline" else 2] if g]
+    if not groups:
+        return
     fig, axes = plt.subplots(1, len(groups), figsize=(6.5 * len(groups), 4.5), squeeze=False)
     for ax, group in zip(axes[0], groups, strict=True):
         if suite == "headline":
-            labels = [f"{r['name']}" for r in group]
-            ax.barh(labels, [r["steps_per_s"] for r in group])
+            bars = ax.barh([r["name"] for r in group], [r["steps_per_s"] for r in group])
             ax.invert_yaxis()
+            for bar, r in zip(bars, group, strict=True):
+                note = f" {r['steps_per_s']:,.0f}"
+                if r["ratio_to_brax"] is not None:
+                    note += f" ({r['ratio_to_brax']:.2f}× Brax)"
+                ax.text(bar.get_width(), bar.get_y() + bar.get_height() / 2, note, va="center", fontsize=8)
             ax.set_xscale("log")
+            ax.set_xlim(right=30 * max(r["steps_per_s"] for r in group))  # room for the notes
             ax.set_xlabel("env steps / s")
         else:
             key, label = PLOT_X[suite]

@@ -123,13 +123,17 @@ TINY_SIZES = Sizes(
 )
 
 
-def time_compiled(fn: Callable, *args, repeats: int = 1) -> tuple[Any, float, float]:
-    """(output, compile seconds, median seconds of ``repeats`` calls of the compiled program)."""
+def time_compiled(fn: Callable, *args, min_seconds: float = 1.0, max_calls: int = 3) -> tuple[Any, float, float]:
+    """(output, compile seconds, median seconds per call of the compiled program).
+
+    Calls again while the calls so far took less than ``min_seconds`` in all (short
+    programs are timed over up to ``max_calls`` calls; long ones once).
+    """
     start = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - start
-    durations = []
-    for _ in range(repeats):
+    durations: list[float] = []
+    while not durations or (sum(durations) < min_seconds and len(durations) < max_calls):
         start = time.perf_counter()
         out = jax.block_until_ready(compiled(*args))
         durations.append(time.perf_counter() - start)
@@ -153,6 +157,14 @@ def make_row(name, kind, env, num_envs, obs_dim, env_steps, compile_s, run_s, nu
         "ratio_to_brax": None,
         **extra,
     }
+
+
+@functools.cache
+def env_dims(env_name: str, episode_length: int) -> tuple[int, int]:
+    """(D, A) of a task. Brax's ``observation_size`` runs an eager reset (~40 s on the CPU the
+    first time in a process), so ask once per task."""
+    env = make_env(env_name, default_backend(env_name), episode_length)
+    return env.observation_size, env.action_size
 
 
 def trainer_config(sizes: Sizes, method: str, env: str, num_envs: int) -> Config:
@@ -182,7 +194,7 @@ def trainer_config(sizes: Sizes, method: str, env: str, num_envs: int) -> Config
 
 def measure_ceiling(sizes: Sizes, env_name: str, num_envs: int, corrupt: bool) -> dict:
     env = make_env(env_name, default_backend(env_name), sizes.episode_length)
-    obs_dim, action_dim = env.observation_size, env.action_size
+    obs_dim, action_dim = env_dims(env_name, sizes.episode_length)
     setting = Corruption(
         eta=jnp.float32(ETA),
         sigma=jnp.float32(SIGMA),
@@ -207,7 +219,7 @@ def measure_ceiling(sizes: Sizes, env_name: str, num_envs: int, corrupt: bool) -
         (state, obs), _ = jax.lax.scan(step, init, jax.random.split(k_steps, sizes.steps))
         return jnp.sum(state.obs) + jnp.sum(obs)
 
-    _, compile_s, run_s = time_compiled(run, jax.random.PRNGKey(0), repeats=3)
+    _, compile_s, run_s = time_compiled(run, jax.random.PRNGKey(0))
     name = "ceiling+corruption" if corrupt else "ceiling"
     return make_row(name, "ceiling", env_name, num_envs, obs_dim, sizes.steps * num_envs, compile_s, run_s)
 
@@ -217,10 +229,10 @@ def measure_trainer(sizes: Sizes, method: str, env_name: str, num_envs: int, num
     train_fn = make_train(config)
     key = jax.random.PRNGKey(config.seed)
     fn, arg = (train_fn, key) if num_seeds == 1 else (jax.vmap(train_fn), jax.random.split(key, num_seeds))
-    (_, metrics), compile_s, run_s = time_compiled(fn, arg)
+    (_, metrics), compile_s, run_s = time_compiled(fn, arg, max_calls=1)
     finite = bool(all(np.all(np.isfinite(np.asarray(v))) for v in metrics.values()))
     steps = num_seeds * config.num_updates * config.steps_per_update
-    obs_dim = make_env(env_name, config.resolved_backend, config.episode_length).observation_size
+    obs_dim, _ = env_dims(env_name, config.episode_length)
     return make_row(
         method, "trainer", env_name, num_envs, obs_dim, steps, compile_s, run_s, num_seeds, finite=finite,
         config=config.to_dict(),
@@ -244,7 +256,7 @@ def measure_brax(sizes: Sizes, env_name: str, num_envs: int) -> dict | None:
         "num_evals": brax_ppo.WARMUP_EPOCHS + 2,
     }
     result = brax_ppo.train(env_name, settings, run_evals=False)
-    obs_dim = make_env(env_name, default_backend(env_name), sizes.episode_length).observation_size
+    obs_dim, _ = env_dims(env_name, sizes.episode_length)
     return make_row(
         "brax_ppo", "brax", env_name, num_envs, obs_dim, result["measured_env_steps"], result["compile_s"],
         result["measured_env_steps"] / result["steps_per_s"], config=result["config"],
@@ -312,8 +324,8 @@ def measure_filter(config: Config, obs_dim: int, action_dim: int, env_label: str
     k_rollout, k_update = jax.random.split(jax.random.PRNGKey(1))
     rollout_inputs = _random_inputs(k_rollout, (unroll, num_envs), obs_dim, action_dim)
     update_inputs = _random_inputs(k_update, (config.num_minibatches, minibatch, config.seq_len), obs_dim, action_dim)
-    _, compile_r, run_r = time_compiled(rollout_filter, params, rollout_inputs, repeats=3)
-    _, compile_u, run_u = time_compiled(update_filter, params, update_inputs, repeats=3)
+    _, compile_r, run_r = time_compiled(rollout_filter, params, rollout_inputs)
+    _, compile_u, run_u = time_compiled(update_filter, params, update_inputs)
     layout = dict(
         num_envs=num_envs,
         unroll_length=unroll,
@@ -392,9 +404,9 @@ class Bench:
     def bi_filter(self, env: str, num_envs: int, obs_dim: int | None = None) -> list[dict]:
         def measure():
             config = trainer_config(self.sizes, "bi", env, num_envs)
-            task = make_env(env, config.resolved_backend, config.episode_length)
+            task_dim, action_dim = env_dims(env, config.episode_length)
             label = env if obs_dim is None else "synthetic"
-            return measure_filter(config, obs_dim or task.observation_size, task.action_size, label)
+            return measure_filter(config, obs_dim or task_dim, action_dim, label)
 
         return self._get(("bi_filter", env, num_envs, obs_dim), measure)
 
@@ -423,13 +435,12 @@ class Bench:
 
     def dims(self) -> None:
         n = self.sizes.dims_num_envs
+        for dim in self.sizes.filter_dims:  # first: cheap, and the clearest view of the O(D³) cost
+            self.bi_filter(self.sizes.env, n, dim)
         for task in self.sizes.tasks:
             self.ceiling(task, n)
             for method in ("ppo", "bi"):
                 self.trainer(method, task, n)
-            self.bi_filter(task, n)
-        for dim in self.sizes.filter_dims:
-            self.bi_filter(self.sizes.env, n, dim)
 
     def seeds(self) -> None:
         n = self.sizes.seeds_num_envs
