@@ -170,7 +170,7 @@ def env_dims(env_name: str, episode_length: int) -> tuple[int, int]:
 def trainer_config(sizes: Sizes, method: str, env: str, num_envs: int) -> Config:
     """The gpu preset at the benchmark's sample layout (Brax's), for ``updates`` updates."""
     if sizes.steps_per_update % num_envs:
-        raise SystemExit(f"steps per update {sizes.steps_per_update} do not split over {num_envs} envs")
+        raise ValueError(f"steps per update {sizes.steps_per_update} do not split over {num_envs} envs")
     unroll = sizes.steps_per_update // num_envs
     seq_len = max(d for d in range(1, min(sizes.seq_len, unroll) + 1) if unroll % d == 0)
     return make_config(
