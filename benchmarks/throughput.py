@@ -115,7 +115,7 @@ TINY_SIZES = Sizes(
     filter_dims=(4, 27),
     seeds=(1, 2),
     seeds_num_envs=8,
-    steps=20,
+    steps=200,
     updates=1,
     steps_per_update=256,
     num_minibatches=4,
@@ -424,8 +424,8 @@ class Bench:
         self.brax_ppo(env, n)
         for method in self.methods:
             self.trainer(method, env, n)
-        if "bi" in self.methods:
-            self.bi_filter(env, n)
+            if method == "bi":
+                self.bi_filter(env, n)
 
     def envs(self) -> None:
         for n in self.sizes.num_envs_list:
