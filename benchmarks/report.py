@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import functools
 import importlib.metadata
 import json
 import math
@@ -107,6 +108,12 @@ PLOT_X = {
 }
 
 
+def _abscissa(suite: str, meta: dict[str, Any], row: dict[str, Any]) -> float:
+    if suite == "seeds":  # the ceiling ran num_envs × seeds envs: plot it at that many seeds
+        return row["num_envs"] * row["num_seeds"] / meta["config"]["seeds_num_envs"]
+    return row[PLOT_X[suite][0]]
+
+
 def plot(suite: str, meta: dict[str, Any], rows: list[dict[str, Any]], path: str) -> None:
     """A PNG of steps/s: bars for the headline, lines over the swept size otherwise."""
     import matplotlib
@@ -133,12 +140,13 @@ def plot(suite: str, meta: dict[str, Any], rows: list[dict[str, Any]], path: str
             ax.set_xlim(right=30 * max(r["steps_per_s"] for r in group))  # room for the notes
             ax.set_xlabel("env steps / s")
         else:
-            key, label = PLOT_X[suite]
+            label = PLOT_X[suite][1]
+            x = functools.partial(_abscissa, suite, meta)
             for name in dict.fromkeys(r["name"] for r in group):
-                points = sorted((r[key], r["steps_per_s"]) for r in group if r["name"] == name)
+                points = sorted((x(r), r["steps_per_s"]) for r in group if r["name"] == name)
                 ax.plot(*zip(*points, strict=True), marker="o", label=name)
             if group[0]["kind"] == "filter":  # the O(D³) guide through the first point
-                points = sorted((r[key], r["steps_per_s"]) for r in group if r["name"] == group[0]["name"])
+                points = sorted((x(r), r["steps_per_s"]) for r in group if r["name"] == group[0]["name"])
                 x0, y0 = points[0]
                 ax.plot([p[0] for p in points], [y0 * (x0 / p[0]) ** 3 for p in points], "k:", label="∝ 1/D³")
             ax.set_xscale("log")
