@@ -261,6 +261,7 @@ def measure_brax(sizes: Sizes, env_name: str, num_envs: int) -> dict | None:
         "brax_ppo", "brax", env_name, num_envs, obs_dim, result["measured_env_steps"], result["compile_s"],
         result["measured_env_steps"] / result["steps_per_s"], config=result["config"],
         epoch_walltimes_s=result["epoch_walltimes_s"], total_s=result["total_s"],
+        steps_per_s_between_callbacks=result["steps_per_s_with_eval"],  # host time; no evals here
     )  # fmt: skip
 
 
