@@ -226,7 +226,9 @@ def measure_ceiling(sizes: Sizes, env_name: str, num_envs: int, corrupt: bool) -
 
 def measure_trainer(sizes: Sizes, method: str, env_name: str, num_envs: int, num_seeds: int = 1) -> dict:
     config = trainer_config(sizes, method, env_name, num_envs)
-    train_fn = make_train(config)
+    start = time.perf_counter()
+    train_fn = make_train(config)  # host set-up: the env, the sizes; nothing compiles yet
+    make_s = time.perf_counter() - start
     key = jax.random.PRNGKey(config.seed)
     fn, arg = (train_fn, key) if num_seeds == 1 else (jax.vmap(train_fn), jax.random.split(key, num_seeds))
     (_, metrics), compile_s, run_s = time_compiled(fn, arg, max_calls=1)
@@ -235,7 +237,7 @@ def measure_trainer(sizes: Sizes, method: str, env_name: str, num_envs: int, num
     obs_dim, _ = env_dims(env_name, config.episode_length)
     return make_row(
         method, "trainer", env_name, num_envs, obs_dim, steps, compile_s, run_s, num_seeds, finite=finite,
-        config=config.to_dict(),
+        make_train_s=make_s, config=config.to_dict(),
     )  # fmt: skip
 
 
