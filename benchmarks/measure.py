@@ -23,7 +23,7 @@ import bippo_jax  # noqa: F401  (import order)
 from benchmarks import brax_ppo
 from bippo_jax.config import Config, make_config
 from bippo_jax.corruption import init_mar_coefficients
-from bippo_jax.envs import default_backend, make_env
+from bippo_jax.envs import default_backend, make_env, observation_size
 from bippo_jax.methods import StepInput
 from bippo_jax.networks import ActorCritic
 from bippo_jax.rollout import Corruption, draw_observation
@@ -124,10 +124,9 @@ def make_row(name, kind, env, num_envs, obs_dim, env_steps, compile_s, run_s, nu
 
 @functools.cache
 def env_dims(env_name: str, episode_length: int) -> tuple[int, int]:
-    """(D, A) of a task. Brax's ``observation_size`` runs an eager reset (~40 s on the CPU the
-    first time in a process), so ask once per task."""
+    """(D, A) of a task, asked once per task (``envs.observation_size`` traces a reset)."""
     env = make_env(env_name, default_backend(env_name), episode_length)
-    return env.observation_size, env.action_size
+    return observation_size(env), env.action_size
 
 
 def trainer_config(sizes: Sizes, method: str, env: str, num_envs: int) -> Config:

@@ -11,6 +11,7 @@ import functools
 import types
 import warnings
 
+import jax
 import jax.numpy as jnp
 from brax import envs as brax_envs
 from brax.envs.base import Env
@@ -73,3 +74,13 @@ def make_env(name: str, backend: str = "auto", episode_length: int = 1000, actio
         warnings.filterwarnings("ignore", message="Brax System, piplines", category=UserWarning)
         env = brax_envs.get_environment(BRAX_NAMES[name], backend=backend)
     return brax_envs.training.wrap(env, episode_length=episode_length, action_repeat=action_repeat)
+
+
+def observation_size(env: Env) -> int:
+    """D of a wrapped (batched) env, from the shape of its reset alone.
+
+    Brax's own ``observation_size`` runs an eager reset, which costs ~40 s on the CPU for an
+    MJX task; abstract evaluation costs a trace.
+    """
+    keys = jax.ShapeDtypeStruct((1, 2), jnp.uint32)
+    return int(jax.eval_shape(env.reset, keys).obs.shape[-1])

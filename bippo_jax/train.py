@@ -31,7 +31,7 @@ import optax
 from bippo_jax import corruption, losses, normalization, policy
 from bippo_jax.agent import Agent
 from bippo_jax.config import Config, validate
-from bippo_jax.envs import make_env
+from bippo_jax.envs import make_env, observation_size
 from bippo_jax.methods import make_imputer
 from bippo_jax.networks import ActorCritic
 from bippo_jax.rollout import (
@@ -178,7 +178,7 @@ def make_train(
     """
     validate(config)
     env = make_env(config.env, config.resolved_backend, config.episode_length, config.action_repeat)
-    obs_dim, action_dim = env.observation_size, env.action_size
+    obs_dim, action_dim = observation_size(env), env.action_size
     agent = make_agent(config, obs_dim, action_dim)
     optimizer = make_optimizer(config)
     num_chunks = config.unroll_length // config.seq_len
