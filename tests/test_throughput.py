@@ -23,7 +23,7 @@ META_KEYS = {"device", "device_kind", "jax", "jaxlib", "brax", "mujoco", "date",
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("throughput")
-    args = ["--suite", "headline", "--tiny", "--methods", "ppo,fa,bi", "--no-brax", "--compile-cache"]
+    args = ["--suite", "headline", "--tiny", "--methods", "ppo,no_such_method,bi", "--no-brax", "--compile-cache"]
     assert throughput.main([*args, "--out", str(out)]) == 0
     (path,) = glob.glob(f"{out}/headline-*.json")
     assert glob.glob(f"{out}/headline-*.png")
@@ -34,7 +34,7 @@ def result(tmp_path_factory):
 def test_json_names_device_versions_and_config(result):
     assert META_KEYS <= set(result)
     assert result["suite"] == "headline" and result["errors"] == []
-    assert result["config"]["methods"] == ["ppo", "bi"]  # fa is not a method (yet): skipped
+    assert result["config"]["methods"] == ["ppo", "bi"]  # an unknown method is skipped with a printed line
 
 
 def test_every_row_is_measured_with_positive_finite_numbers(result):
