@@ -89,6 +89,9 @@ class Config:
         num_eval_envs fresh environments under the same corruption and reports the mean
         return as the metric ``eval_return`` (carried between evaluations).
       deterministic_eval: act with the policy mean (else sample, as Brax's default).
+    Devices
+      num_devices: devices the environment batch is split over (data parallel, gradients
+        averaged; 0 = every device JAX sees, on every host); num_envs must divide by it.
     Run
       seed, num_seeds (seeds trained at once with vmap), log_every (updates between
       progress lines), out_dir (run folders go here), preset (where defaults came from).
@@ -138,6 +141,7 @@ class Config:
     num_eval_envs: int = 16
     deterministic_eval: bool = True
 
+    num_devices: int = 0
     seed: int = 0
     num_seeds: int = 1
     log_every: int = 5
@@ -342,6 +346,8 @@ def validate(config: Config) -> None:
             raise ConfigError(f"{key}={value}: must be >= 0")
     if not isinstance(c.eval_every, int) or c.eval_every < 0:
         raise ConfigError(f"eval_every={c.eval_every!r}: must be an integer >= 0 (0 = no evaluation)")
+    if not isinstance(c.num_devices, int) or c.num_devices < 0:
+        raise ConfigError(f"num_devices={c.num_devices!r}: must be an integer >= 0 (0 = all devices)")
     if c.seed < 0:
         raise ConfigError(f"seed={c.seed}: must be >= 0")
     if c.unroll_length % c.seq_len:

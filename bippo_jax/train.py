@@ -28,9 +28,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from bippo_jax import corruption, losses, normalization, policy
+from bippo_jax import corruption, losses, normalization, parallel, policy
 from bippo_jax.agent import Agent
-from bippo_jax.config import Config, validate
+from bippo_jax.config import Config, ConfigError, validate
 from bippo_jax.envs import make_env, observation_size
 from bippo_jax.methods import make_imputer
 from bippo_jax.networks import ActorCritic
@@ -165,6 +165,20 @@ def normalize_rewards(rewards, dones, stats, discounted_return, gamma, clip=10.0
     return scaled, stats, discounted_return
 
 
+def _env_splitter(config: Config) -> Callable[..., Any]:
+    """``split(tree, axis=0)``: the env axis split over ``config.num_devices`` devices (identity on one)."""
+    num_devices = parallel.resolve_num_devices(config.num_devices)
+    if config.num_envs % num_devices:
+        raise ConfigError(
+            f"num_envs={config.num_envs} does not split over num_devices={num_devices} devices; "
+            "choose a num_envs divisible by the device count"
+        )
+    if num_devices == 1:
+        return lambda tree, axis=0: tree
+    mesh = parallel.make_mesh(num_devices)
+    return lambda tree, axis=0: parallel.split_envs(tree, mesh, axis)
+
+
 def make_train(
     config: Config, progress_fn: Callable[[dict[str, Any]], None] | None = None
 ) -> Callable[..., tuple[TrainState, dict[str, jax.Array]]]:
@@ -178,6 +192,7 @@ def make_train(
     """
     validate(config)
     env = make_env(config.env, config.resolved_backend, config.episode_length, config.action_repeat)
+    split_envs = _env_splitter(config)
     obs_dim, action_dim = observation_size(env), env.action_size
     agent = make_agent(config, obs_dim, action_dim)
     optimizer = make_optimizer(config)
@@ -246,6 +261,8 @@ def make_train(
             num_chunks,
             config.seq_len,
         )
+        env_carry, transitions = split_envs(env_carry), split_envs(transitions, axis=2)
+        start_states = split_envs(start_states, axis=1)
         bootstrap = bootstrap_value(agent, state.params, state.norm, state.setting, env_carry, k_bootstrap)
 
         def flat_time(x):  # [C, L, B, ...] -> [T, B, ...]
@@ -337,14 +354,14 @@ def make_train(
             params=params,
             opt_state=optimizer.init(params),
             norm=normalization.init_stats(obs_dim),
-            env=reset(env, agent, params, k_env, config.num_envs, setting),
+            env=split_envs(reset(env, agent, params, k_env, config.num_envs, setting)),
             setting=setting,
             key=k_run,
             update=jnp.zeros((), jnp.int32),
             last_return=jnp.zeros((), jnp.float32),
             eval_return=jnp.zeros((), jnp.float32),
             reward_stats=normalization.init_stats(1),
-            discounted_return=jnp.zeros((config.num_envs,)),
+            discounted_return=split_envs(jnp.zeros((config.num_envs,))),
         )
 
     def train_fn(key: jax.Array, eta: jax.Array | float | None = None, sigma: jax.Array | float | None = None):
