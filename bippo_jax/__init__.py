@@ -1,7 +1,8 @@
 """bippo_jax: Belief-Imputation PPO for incomplete and noisy observations, on Brax/MJX.
 
-Entry points: ``bippo_jax.config.make_config``, ``bippo_jax.train.make_train`` and the
-command line ``python -m bippo_jax.train``. The belief filter's public functions are
+Entry points: ``bippo_jax.config.make_config``, ``bippo_jax.train.make_train``,
+``bippo_jax.load_policy(run_dir)`` (a trained policy for inference) and the command line
+``python -m bippo_jax.train``. The belief filter's public functions are
 ``bippo_jax.belief.kalman_update`` and ``bippo_jax.belief.masked_log_likelihood``.
 """
 
@@ -35,3 +36,12 @@ if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
             )
     except (ImportError, AttributeError):  # a jax without this private helper: nothing to check
         pass
+
+
+def __getattr__(name: str):
+    # Imported on first use, so that importing bippo_jax sets the variable above before JAX loads.
+    if name == "load_policy":
+        from bippo_jax.policy import load_policy
+
+        return load_policy
+    raise AttributeError(f"module 'bippo_jax' has no attribute {name!r}")

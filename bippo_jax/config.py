@@ -82,6 +82,12 @@ class Config:
     Run
       seed, num_seeds (seeds trained at once with vmap), log_every (updates between
       progress lines), out_dir (run folders go here), preset (where defaults came from).
+    Checkpoints and logging (host side; they never change what is computed)
+      checkpoint_every: updates between full-state checkpoints (0 = only the final one);
+        the command line runs the jitted program in chunks of this many updates.
+      keep_checkpoints: how many of the latest checkpoints to keep (the best one by
+        evaluation return is kept as well).
+      tensorboard: also write TensorBoard event files into the run folder.
     """
 
     env: str = "inverted_pendulum"
@@ -131,6 +137,10 @@ class Config:
     out_dir: str = "runs"
     preset: str = "cpu"
 
+    checkpoint_every: int = 10
+    keep_checkpoints: int = 3
+    tensorboard: bool = True
+
     # ---- derived sizes -------------------------------------------------------------
     @property
     def steps_per_update(self) -> int:
@@ -175,6 +185,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         update_epochs=10,
         eval_every=10,
         log_every=20,
+        checkpoint_every=100,
     ),
     # The GPU default: Brax's published Ant sample layout (4096 envs, 327,680 env steps
     # per update in 32 minibatches of 10,240 steps, 4 epochs), with the discount, reward
@@ -265,6 +276,33 @@ def make_config(overrides: dict[str, Any] | None = None) -> Config:
     return config
 
 
+# Keys a resumed run may change: they decide how long to train and what the host writes,
+# never what the updates up to the checkpoint computed.
+RESUMABLE_KEYS = ("total_steps", "log_every", "out_dir", "checkpoint_every", "keep_checkpoints", "tensorboard")
+
+
+def resume_config(saved: dict[str, Any], overrides: dict[str, Any]) -> Config:
+    """The config of a resumed run: the checkpoint's ``saved`` one with ``overrides`` applied.
+
+    Overrides may change only ``RESUMABLE_KEYS`` (e.g. ``total_steps`` to train longer);
+    any other key given with a different value raises ConfigError naming every such key.
+    """
+    original = make_config(saved)
+    resumed = make_config({**saved, **overrides})
+    differing = [
+        f"{f.name} (checkpoint {getattr(original, f.name)!r}, given {getattr(resumed, f.name)!r})"
+        for f in dataclasses.fields(Config)
+        if f.name not in RESUMABLE_KEYS and getattr(original, f.name) != getattr(resumed, f.name)
+    ]
+    if differing:
+        raise ConfigError(
+            "resume: the config differs from the checkpoint's in "
+            + ", ".join(differing)
+            + f"; only {', '.join(RESUMABLE_KEYS)} may change when resuming"
+        )
+    return resumed
+
+
 def parse_overrides(args: list[str]) -> dict[str, str]:
     """Parses ``key=value`` command-line words into a dict (later words win)."""
     out: dict[str, str] = {}
@@ -308,6 +346,7 @@ def validate(config: Config) -> None:
         "num_seeds",
         "log_every",
         "num_eval_envs",
+        "keep_checkpoints",
     ):
         value = getattr(c, key)
         if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
@@ -326,6 +365,8 @@ def validate(config: Config) -> None:
             raise ConfigError(f"{key}={value}: must be >= 0")
     if not isinstance(c.eval_every, int) or c.eval_every < 0:
         raise ConfigError(f"eval_every={c.eval_every!r}: must be an integer >= 0 (0 = no evaluation)")
+    if not isinstance(c.checkpoint_every, int) or c.checkpoint_every < 0:
+        raise ConfigError(f"checkpoint_every={c.checkpoint_every!r}: must be an integer >= 0 (0 = only the final)")
     if c.seed < 0:
         raise ConfigError(f"seed={c.seed}: must be >= 0")
     if c.unroll_length % c.seq_len:

@@ -1,4 +1,5 @@
-"""Host-side run output: the run folder, progress lines, the metrics CSV, final parameters.
+"""Host-side run output: the run folder, progress lines, the metrics CSV, TensorBoard event
+files, final parameters, and finding where a run first went NaN/Inf.
 
 Nothing here is traced. Files are written to a temporary name and renamed into place, so
 a run killed mid-write never leaves a half-written file under the final name.
@@ -12,8 +13,9 @@ import io
 import math
 import os
 import sys
+import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -34,12 +36,20 @@ def make_run_dir(out_dir: str, name: str) -> str:
         path = os.path.join(out_dir, f"{name}-{stamp}-{suffix}")
     try:
         os.makedirs(path)
+    except OSError as e:
+        raise RunDirError(f"out_dir={out_dir!r} is not writable: {e.strerror or e}") from None
+    return check_writable(path, f"out_dir={out_dir!r}")
+
+
+def check_writable(path: str, what: str | None = None) -> str:
+    """Returns ``path`` after writing and removing a probe file in it (RunDirError if that fails)."""
+    try:
         probe = os.path.join(path, ".write-test")
         with open(probe, "w") as f:
             f.write("ok")
         os.remove(probe)
     except OSError as e:
-        raise RunDirError(f"out_dir={out_dir!r} is not writable: {e.strerror or e}") from None
+        raise RunDirError(f"{what or repr(path)} is not writable: {e.strerror or e}") from None
     return path
 
 
@@ -78,17 +88,24 @@ def write_params(path: str, tree: Any) -> None:
     write_atomic(path, serialization.to_bytes(tree))
 
 
-def first_nonfinite(metrics: Mapping[str, np.ndarray]) -> tuple[str, int] | None:
-    """(metric name, 1-based update) of the earliest NaN/Inf, or None."""
+def first_failure(metrics: Mapping[str, np.ndarray], order: Sequence[str] = ()) -> tuple[str, int] | None:
+    """(metric name, 1-based update) of the earliest NaN/Inf, or None.
+
+    Metrics named ``*_finite`` are health flags: 0 marks the failure. Several failures at
+    the same update are ranked by ``order`` (the order in which an update computes them),
+    names not in it last.
+    """
     earliest = None
     for name, value in metrics.items():
         value = np.asarray(value)
-        bad = ~np.isfinite(value.reshape(-1, value.shape[-1]))
+        value = value.reshape(-1, value.shape[-1])
+        bad = (value == 0) if name.endswith("_finite") else ~np.isfinite(value)
         if bad.any():
             update = int(np.argmax(bad.any(0))) + 1
-            if earliest is None or update < earliest[1]:
-                earliest = (name, update)
-    return earliest
+            rank = (update, order.index(name) if name in order else len(order))
+            if earliest is None or rank < earliest[0]:
+                earliest = (rank, name)
+    return None if earliest is None else (earliest[1], earliest[0][0])
 
 
 def best_episode_return(metrics: Mapping[str, np.ndarray]) -> float:
@@ -149,3 +166,51 @@ class Progress:
         if math.isfinite(eta_s):
             line += f"  eta {eta_s:5.0f}s"
         print(line, file=self.stream, flush=True)
+
+
+class TensorBoard:
+    """Scalars of every update into TensorBoard event files in the run folder (tensorboardX).
+
+    The step is the env step; with several seeds, each metric is the mean over seeds. On a
+    resumed run ``purge_step`` drops events a killed run wrote after its last checkpoint.
+    """
+
+    def __init__(self, run_dir: str, purge_step: int | None = None):
+        from tensorboardX import SummaryWriter  # a Brax dependency; imported only when used
+
+        self._writer = SummaryWriter(logdir=run_dir, purge_step=purge_step, flush_secs=30)
+
+    def write(self, metrics: Mapping[str, np.ndarray]) -> None:
+        """``metrics``: name -> [seeds, updates] for the updates of one chunk."""
+        means = {k: np.asarray(v, np.float64).mean(0) for k, v in metrics.items()}
+        for u, step in enumerate(means["env_steps"]):
+            for name, value in means.items():
+                if name != "env_steps":
+                    self._writer.add_scalar(f"train/{name}", float(value[u]), int(step))
+        self._writer.flush()
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+class Heartbeat:
+    """Prints ``message`` with the elapsed time every ``every`` seconds until stopped (a context
+    manager), so that a long compilation never leaves the user without output."""
+
+    def __init__(self, message: str, every: float = 30.0, stream=None):
+        self.message, self.every, self.stream = message, every, stream or sys.stdout
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+
+    def _beat(self) -> None:
+        start = time.perf_counter()
+        while not self._stop.wait(self.every):
+            print(f"{self.message} ({time.perf_counter() - start:.0f}s)", file=self.stream, flush=True)
+
+    def __enter__(self) -> Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()

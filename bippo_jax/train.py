@@ -15,6 +15,12 @@ One call of ``train_fn(key, eta, sigma)`` is the whole run: ``lax.scan`` over up
 ``jax.vmap(train_fn)(keys)`` trains several seeds at once; η and σ are array arguments,
 so ``jax.vmap(train_fn, in_axes=(None, 0))(key, etas)`` trains a robustness curve.
 
+``make_trainer(config)`` exposes the same program in two pieces for host code that must
+stop between updates (checkpoints, resume): ``init(key, eta, sigma) -> TrainState`` and
+``run(state, n) -> (state, metrics [n])``, a ``lax.scan`` of the very same update step, so
+``run(run(init(key), a), b)`` continues the random stream exactly where one scan of a + b
+updates would be.
+
 Command line: ``python -m bippo_jax.train env=ant eta=0.3`` (see ``bippo_jax.cli``).
 """
 
@@ -83,11 +89,37 @@ METRIC_NAMES = (
     "missing_fraction",
     "grad_norm",
 )
+# Health flags (1.0 = every entry finite), checked on the host between chunks to name where a
+# NaN/Inf first appeared: the networks' parameters after the update, and the imputer state
+# (BI-PPO's beliefs) carried out of the rollout.
+HEALTH_METRICS = ("params_finite", "imputer_state_finite")
 EVAL_METRIC = "eval_return"  # present when config.eval_every > 0
+# The order in which one update computes its metrics (rollout, losses, new parameters,
+# evaluation): of several NaN/Inf in the same update, the first in this order came first.
+FAILURE_ORDER = (
+    "imputer_state_finite",
+    "imputation_mse",
+    "episode_return",
+    "policy_objective",
+    "value_loss",
+    "model_nll",
+    "entropy",
+    "approx_kl",
+    "clip_fraction",
+    "grad_norm",
+    "params_finite",
+    EVAL_METRIC,
+)
 
 
 def metric_names(config: Config) -> tuple[str, ...]:
-    return METRIC_NAMES + ((EVAL_METRIC,) if config.eval_every > 0 else ())
+    return METRIC_NAMES + HEALTH_METRICS + ((EVAL_METRIC,) if config.eval_every > 0 else ())
+
+
+def all_finite(tree) -> jax.Array:
+    """[] float32: 1.0 if every entry of every floating leaf of ``tree`` is finite, else 0.0."""
+    flags = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(flags)).astype(jnp.float32) if flags else jnp.ones((), jnp.float32)
 
 
 def make_agent(config: Config, obs_dim: int, action_dim: int) -> Agent:
@@ -165,12 +197,20 @@ def normalize_rewards(rewards, dones, stats, discounted_return, gamma, clip=10.0
     return scaled, stats, discounted_return
 
 
-def make_train(
-    config: Config, progress_fn: Callable[[dict[str, Any]], None] | None = None
-) -> Callable[..., tuple[TrainState, dict[str, jax.Array]]]:
-    """Builds ``train_fn(key, eta=None, sigma=None) -> (final TrainState, metrics)``.
+class Trainer(NamedTuple):
+    """The training program in pieces (see ``make_trainer``)."""
 
-    ``metrics`` maps each name in ``metric_names(config)`` to an array [num_updates]. ``eta`` and
+    init: Callable[..., TrainState]  # (key, eta=None, sigma=None) -> TrainState
+    run: Callable[[TrainState, int], tuple[TrainState, dict[str, jax.Array]]]  # (state, n) -> (state, [n] metrics)
+    agent: Agent
+    env: Any
+
+
+def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] | None = None) -> Trainer:
+    """Builds the jitted pieces ``init(key, eta=None, sigma=None) -> TrainState`` and
+    ``run(state, n) -> (state after n more updates, metrics)`` (``n`` static).
+
+    ``metrics`` maps each name in ``metric_names(config)`` to an array [n]. ``eta`` and
     ``sigma`` default to the config's values and may be traced (vmapped) arrays.
     ``progress_fn``, if given, is called on the host after every update with that
     update's metrics (numpy scalars; once per vmapped element) through
@@ -304,6 +344,7 @@ def make_train(
             missing_fraction=1.0 - jnp.mean(transitions.inp.mask.astype(jnp.float32)),
             eval_return=eval_return,
         )
+        metrics.update(params_finite=all_finite(params), imputer_state_finite=all_finite(env_carry.agent_state))
         metrics = {name: metrics[name] for name in names}
         if progress_fn is not None:
             jax.debug.callback(progress_fn, metrics)
@@ -322,7 +363,7 @@ def make_train(
         )
         return new_state, metrics
 
-    def init_state(key, eta, sigma) -> TrainState:
+    def init_state(key, eta=None, sigma=None) -> TrainState:
         k_params, k_mar, k_env, k_run = jax.random.split(key, 4)
         setting = Corruption(
             eta=jnp.asarray(config.eta if eta is None else eta, jnp.float32),
@@ -345,9 +386,30 @@ def make_train(
             discounted_return=jnp.zeros((config.num_envs,)),
         )
 
+    def run_updates(state: TrainState, num_updates: int):
+        return jax.lax.scan(update_step, state, None, length=num_updates)
+
+    return Trainer(
+        init=jax.jit(init_state),
+        run=jax.jit(run_updates, static_argnums=1),
+        agent=agent,
+        env=env,
+    )
+
+
+def make_train(
+    config: Config, progress_fn: Callable[[dict[str, Any]], None] | None = None
+) -> Callable[..., tuple[TrainState, dict[str, jax.Array]]]:
+    """Builds ``train_fn(key, eta=None, sigma=None) -> (final TrainState, metrics)``: one jitted
+    program for the whole run, ``run(init(key, eta, sigma), num_updates)`` of ``make_trainer``.
+
+    ``metrics`` maps each name in ``metric_names(config)`` to an array [num_updates]; the
+    arguments and ``progress_fn`` are those of ``make_trainer``.
+    """
+    trainer = make_trainer(config, progress_fn)
+
     def train_fn(key: jax.Array, eta: jax.Array | float | None = None, sigma: jax.Array | float | None = None):
-        state = init_state(key, eta, sigma)
-        return jax.lax.scan(update_step, state, None, length=config.num_updates)
+        return trainer.run(trainer.init(key, eta, sigma), config.num_updates)
 
     return jax.jit(train_fn)
 
