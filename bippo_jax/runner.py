@@ -73,34 +73,40 @@ def programs(config: Config) -> Programs:
     return Programs(init=jax.jit(jax.vmap(trainer.init)), run=run, relay=relay, agent=trainer.agent)
 
 
-def _wait(tree: Any) -> Any:
-    """Blocks until every array of ``tree`` is computed, polling, so that Ctrl-C is seen now
-    (a blocking wait inside XLA would hold it until the whole chunk is done)."""
-    leaves = jax.tree.leaves(tree)
-    while not all(x.is_ready() for x in leaves):
-        time.sleep(0.05)
-    return tree
+class _Worker:
+    """Runs ``fn`` (a compilation, or a chunk until its results are computed) on a daemon thread.
+
+    ``wait()`` blocks in short joins, so a Ctrl-C reaches the main thread at once and the
+    result is not lost: a call into XLA on the main thread would hold the interrupt until it
+    returned (on the CPU a chunk's call returns only when the chunk is done) and then raise
+    it in place of the result.
+    """
+
+    def __init__(self, fn: Callable[[], Any]):
+        self._result: dict[str, Any] = {}
+        self.done = threading.Event()  # (an interrupted Thread.join can report a live thread dead)
+        threading.Thread(target=self._work, args=(fn,), daemon=True).start()
+
+    def _work(self, fn: Callable[[], Any]) -> None:
+        try:
+            self._result["value"] = fn()
+        except BaseException as e:  # handed to the main thread by wait()
+            self._result["error"] = e
+        finally:
+            self.done.set()
+
+    def wait(self) -> Any:
+        while not self.done.wait(0.1):
+            pass
+        if "error" in self._result:
+            raise self._result["error"]
+        return self._result["value"]
 
 
 def _in_background(fn: Callable[[], Any], heartbeat: str) -> Any:
-    """Runs ``fn`` (a compilation) on a worker thread while printing ``heartbeat`` lines; the main
-    thread stays interruptible."""
-    result: dict[str, Any] = {}
-
-    def work():
-        try:
-            result["value"] = fn()
-        except BaseException as e:  # handed to the main thread
-            result["error"] = e
-
-    worker = threading.Thread(target=work, daemon=True)
+    """``fn()`` on a worker thread while ``heartbeat`` lines are printed; interruptible."""
     with run_io.Heartbeat(heartbeat, HEARTBEAT_S):
-        worker.start()
-        while worker.is_alive():
-            worker.join(0.1)
-    if "error" in result:
-        raise result["error"]
-    return result["value"]
+        return _Worker(fn).wait()
 
 
 def chunk_sizes(start: int, num_updates: int, every: int) -> list[int]:
@@ -172,6 +178,22 @@ def _last_good(run_dir: str) -> str:
     return f"the last good checkpoint is {found[-1].path} (update {found[-1].update})" if found else "no checkpoint"
 
 
+def _wait_or_finish(chunk: _Worker, first: int, last: int) -> tuple[Any, bool]:
+    """Waits for a chunk; on the first Ctrl-C, finishes it anyway so that it can be saved.
+
+    Returns (result, interrupted). A second Ctrl-C propagates (nothing more is saved).
+    """
+    try:
+        return chunk.wait(), False
+    except KeyboardInterrupt:
+        print(
+            f"\ninterrupted: finishing updates {first}..{last} (in flight) to save them; Ctrl-C again to stop now",
+            file=sys.stderr,
+            flush=True,
+        )
+        return chunk.wait(), True
+
+
 def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None = None) -> int:
     """Trains ``config`` into ``run_dir`` (from checkpoint ``resume`` if given); returns the exit status."""
     program = programs(program_config(config))
@@ -195,8 +217,8 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
             return {n: program.run.lower(run.state, n).compile() for n in set(sizes)}
 
         print(
-            f"compiling the training program ({len(set(sizes))} chunk size(s) of {sorted(set(sizes))} updates; "
-            "the first compile of an MJX task takes ~0.5-3 minutes on a CPU) ...",
+            f"compiling the training program (chunks of {'/'.join(map(str, sorted(set(sizes))))} updates; "
+            "an MJX task's first compile takes ~0.5-3 minutes on a CPU) ...",
             flush=True,
         )
         start = time.perf_counter()
@@ -206,19 +228,21 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
 
         program.relay.target = progress
         start = time.perf_counter()
+        chunk = None
         for n in sizes:
-            new_state, metrics = _wait(compiled[n](run.state))
+            first = run.update + 1
+            chunk = _Worker(functools.partial(lambda f, x: jax.block_until_ready(f(x)), compiled[n], run.state))
+            (new_state, metrics), interrupted = _wait_or_finish(chunk, first, first + n - 1)
             metrics = {k: np.asarray(v) for k, v in metrics.items()}
-            failure = run_io.first_failure(metrics, FAILURE_ORDER)
-            first_update = run.update + 1
             run.history = _concat(run.history, metrics)
             run.write_metrics()
             if board is not None:
                 board.write(metrics)
+            failure = run_io.first_failure(metrics, FAILURE_ORDER)
             if failure is not None:
                 progress.flush()
                 name, offset = failure
-                update = first_update + offset - 1
+                update = first + offset - 1
                 print(
                     f"error: training went numerically wrong: {_describe_failure(name, new_state)} is NaN/Inf "
                     f"first at update {update} (env step {update * config.steps_per_update:,}); "
@@ -228,19 +252,29 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
                 return FAILED
             run.state = new_state
             run.save()
+            if interrupted:
+                raise KeyboardInterrupt
         train_s = time.perf_counter() - start
         progress.flush()
         return _finish(run, compile_s, train_s, sum(sizes))
     except KeyboardInterrupt:
         program.relay.target = None
         progress.flush()
-        if run.update > run.saved_update:
+        if run.update > run.saved_update:  # the interrupt hit the save of a completed chunk: save it again
             run.save()
         print(
-            f"\ninterrupted at update {run.update}; {_last_good(run_dir)}. "
+            f"stopped at update {run.update}; {_last_good(run_dir)}. "
             f"Resume with: python -m bippo_jax.train resume={run_dir}",
             file=sys.stderr,
+            flush=True,
         )
+        if chunk is not None and not chunk.done.is_set():
+            # A second Ctrl-C left a chunk running in XLA on a worker thread; the interpreter's
+            # shutdown would abort under it, so leave at once (every file is written and closed).
+            if board is not None:
+                board.close()
+            sys.stdout.flush()
+            os._exit(INTERRUPTED)
         return INTERRUPTED
     except (OSError, checkpoint.CheckpointError) as e:
         print(f"error: {e}; {_last_good(run_dir)}", file=sys.stderr)
