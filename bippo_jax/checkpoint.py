@@ -247,4 +247,6 @@ def restore(path: str, abstract_state: Any) -> tuple[Any, dict[str, np.ndarray],
     values = iter(jax.tree.leaves(restored))
     leaves, treedef = jax.tree.flatten(target)
     state = treedef.unflatten([jnp.zeros(x.shape, x.dtype) if x.size == 0 else next(values) for x in leaves])
-    return state, metrics, meta
+    # Committed to the device like a jitted program's outputs, so that a program compiled for
+    # the fresh state serves the restored one too (an uncommitted leaf changes its signature).
+    return jax.device_put(state, sharding), metrics, meta

@@ -15,13 +15,25 @@ def test_best_episode_return_ignores_updates_before_the_first_episode():
     assert np.isnan(run_io.best_episode_return({"episode_return": np.zeros(2), "episodes": np.zeros(2)}))
 
 
-def test_first_nonfinite_names_metric_and_earliest_update():
+def test_first_failure_names_metric_and_earliest_update():
     metrics = {
         "value_loss": np.array([[1.0, 2.0, np.nan], [1.0, 1.0, 1.0]]),
         "model_nll": np.array([[0, 0, 0], [0, np.inf, 0]]),
     }
-    assert run_io.first_nonfinite(metrics) == ("model_nll", 2)
-    assert run_io.first_nonfinite({"x": np.ones((2, 3))}) is None
+    assert run_io.first_failure(metrics) == ("model_nll", 2)
+    assert run_io.first_failure({"x": np.ones((2, 3))}) is None
+
+
+def test_first_failure_reads_health_flags_and_ranks_one_update_by_order():
+    metrics = {
+        "value_loss": np.array([1.0, np.nan, np.nan]),
+        "params_finite": np.array([1.0, 0.0, 0.0]),
+        "imputer_state_finite": np.array([1.0, 1.0, 0.0]),
+    }
+    order = ("imputer_state_finite", "value_loss", "params_finite")
+    assert run_io.first_failure(metrics, order) == ("value_loss", 2)
+    assert run_io.first_failure({"params_finite": np.ones(3)}, order) is None
+    assert run_io.first_failure({k: v[2:] for k, v in metrics.items()}, order) == ("imputer_state_finite", 1)
 
 
 def test_progress_averages_vmapped_calls_of_one_update_and_prints_every_k():

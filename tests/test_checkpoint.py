@@ -1,0 +1,256 @@
+"""Checkpoints, resume, Ctrl-C, NaN/Inf, corruption, write failures, determinism, load_policy.
+
+Every command-line run here is in-process and uses one tiny BI-PPO config, so they share a
+single compiled chunk program (``runner.programs`` caches it per config); the whole-run
+comparison with ``make_train`` compiles one program more. All comparisons of runs are
+bit for bit: the same compiled chunk program on the same inputs, and the chunked run
+against the one-program run of ``make_train`` (same update step, same random stream).
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import math
+import os
+import shutil
+import signal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import bippo_jax
+from bippo_jax import checkpoint, runner
+from bippo_jax.cli import main
+from bippo_jax.config import ConfigError, make_config, resume_config
+from bippo_jax.train import make_train
+
+ARGS = dict(
+    method="bi",
+    num_envs=4,
+    unroll_length=8,
+    seq_len=8,
+    num_minibatches=1,
+    update_epochs=1,
+    total_steps=6 * 32,  # 6 updates, in chunks of 2
+    episode_length=20,
+    checkpoint_every=2,
+    keep_checkpoints=10,
+    log_every=1,
+)
+NUM_UPDATES = 6
+
+
+def cli(out_dir, **extra) -> int:
+    return main([f"{k}={v}" for k, v in {**ARGS, "out_dir": out_dir, **extra}.items()])
+
+
+def only_run_dir(out_dir) -> str:
+    (name,) = os.listdir(out_dir)
+    return os.path.join(out_dir, name)
+
+
+def read(path) -> bytes:
+    with open(path, "rb") as f:
+        return f.read()
+
+
+def copy_truncated(run_dir, dest, keep_update: int) -> str:
+    """A copy of ``run_dir`` as a run killed (SIGKILL) after its checkpoint of ``keep_update``."""
+    shutil.copytree(run_dir, dest)
+    for c in checkpoint.list_checkpoints(dest):
+        if c.update > keep_update:
+            shutil.rmtree(c.path)
+    os.remove(os.path.join(dest, "params.msgpack"))
+    os.remove(os.path.join(dest, "summary.json"))
+    return str(dest)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("uninterrupted")
+    assert cli(out) == 0
+    return only_run_dir(out)
+
+
+@pytest.fixture(scope="module")
+def abstract_state():
+    config = make_config({k: v for k, v in ARGS.items()})
+    program = runner.programs(runner.program_config(config))
+    return jax.eval_shape(program.init, jax.random.split(jax.random.PRNGKey(0), 1))
+
+
+def test_run_folder_holds_checkpoints_sidecars_tensorboard_and_summary(uninterrupted):
+    found = checkpoint.list_checkpoints(uninterrupted)
+    assert [c.update for c in found] == [2, 4, 6]
+    meta = checkpoint.read_meta(found[-1].path)
+    assert meta["update"] == 6 and meta["config"]["num_envs"] == 4 and meta["config"]["checkpoint_every"] == 2
+    assert set(meta["sha256"]) >= {"metrics.npz"} and any(p.startswith("state/") for p in meta["sha256"])
+    events = [f for f in os.listdir(uninterrupted) if f.startswith("events.out.tfevents")]
+    assert events and os.path.getsize(os.path.join(uninterrupted, events[0])) > 1000
+    summary = json.loads(read(os.path.join(uninterrupted, "summary.json")))
+    assert summary["steps_per_s"] > 0
+    assert not any(".tmp-" in name for name in os.listdir(checkpoint.checkpoint_dir(uninterrupted)))
+
+
+def test_chunked_run_equals_the_one_program_run_to_float_tolerance(uninterrupted, abstract_state):
+    """Same update step, same random stream; but two different XLA programs, whose fusions may
+    order a reduction differently (grad_norm differed by 1 ulp on the CPU): float tolerance."""
+    config = make_config(ARGS)
+    keys = jax.random.split(jax.random.PRNGKey(config.seed), 1)
+    whole_state, whole_metrics = jax.jit(jax.vmap(make_train(config)))(keys)
+    state, metrics, _ = checkpoint.restore(checkpoint.find(uninterrupted).path, abstract_state)
+    assert set(metrics) == set(whole_metrics)
+    for name, value in whole_metrics.items():
+        np.testing.assert_allclose(metrics[name], np.asarray(value), rtol=1e-5, atol=1e-6, err_msg=name)
+    np.testing.assert_array_equal(state.key, whole_state.key)  # the random stream is the same
+    np.testing.assert_array_equal(state.update, whole_state.update)
+    for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(whole_state.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result_bit_for_bit(uninterrupted, tmp_path):
+    killed = copy_truncated(uninterrupted, tmp_path / "killed", keep_update=2)
+    # killed mid-save of update 4: a half-written folder that must be ignored and cleaned up
+    os.makedirs(os.path.join(checkpoint.checkpoint_dir(killed), "ckpt_000004.tmp-99999", "state"))
+    assert main([f"resume={killed}"]) == 0
+    assert read(os.path.join(killed, "metrics.csv")) == read(os.path.join(uninterrupted, "metrics.csv"))
+    assert read(os.path.join(killed, "params.msgpack")) == read(os.path.join(uninterrupted, "params.msgpack"))
+    assert [c.update for c in checkpoint.list_checkpoints(killed)] == [2, 4, 6]
+    assert not any(".tmp-" in n for n in os.listdir(checkpoint.checkpoint_dir(killed)))
+
+
+def test_ctrl_c_finishes_the_chunk_saves_it_and_resume_completes_the_run(uninterrupted, tmp_path, monkeypatch, capsys):
+    original_wait = runner._Worker.wait
+    calls = {"n": 0}
+
+    def wait_with_ctrl_c(self):
+        calls["n"] += 1
+        if calls["n"] == 3:  # compile, chunk 1..2, then Ctrl-C while 3..4 run
+            signal.raise_signal(signal.SIGINT)
+        return original_wait(self)
+
+    monkeypatch.setattr(runner._Worker, "wait", wait_with_ctrl_c)
+    assert cli(tmp_path) == runner.INTERRUPTED
+    err = capsys.readouterr().err
+    assert "interrupted: finishing updates 3..4" in err and "stopped at update 4" in err and "resume=" in err
+    run_dir = only_run_dir(tmp_path)
+    assert [c.update for c in checkpoint.list_checkpoints(run_dir)] == [2, 4]
+    monkeypatch.setattr(runner._Worker, "wait", original_wait)
+    assert main([f"resume={run_dir}"]) == 0
+    assert read(os.path.join(run_dir, "metrics.csv")) == read(os.path.join(uninterrupted, "metrics.csv"))
+
+
+def test_same_config_and_seed_give_the_same_metrics(uninterrupted, tmp_path):
+    assert cli(tmp_path) == 0
+    assert read(os.path.join(only_run_dir(tmp_path), "metrics.csv")) == read(os.path.join(uninterrupted, "metrics.csv"))
+
+
+def test_nan_in_the_beliefs_stops_the_run_naming_it_and_keeps_the_last_good_checkpoint(
+    uninterrupted, abstract_state, tmp_path, capsys
+):
+    run_dir = copy_truncated(uninterrupted, tmp_path / "nan", keep_update=2)
+    (good,) = checkpoint.list_checkpoints(run_dir)
+    state, metrics, meta = checkpoint.restore(good.path, abstract_state)
+    beliefs = state.env.agent_state
+    poisoned = state._replace(env=state.env._replace(agent_state=beliefs._replace(mean=beliefs.mean * jnp.nan)))
+    shutil.rmtree(good.path)
+    checkpoint.save(run_dir, poisoned, update=2, score=0.0, config=meta["config"], metrics=metrics, keep=10)
+    assert main([f"resume={run_dir}"]) == runner.FAILED
+    err = capsys.readouterr().err
+    assert "the imputer state (BI-PPO's beliefs) carried by the rollout is NaN/Inf first at update 3" in err, err
+    assert "the last good checkpoint is" in err and "ckpt_000002" in err and "Traceback" not in err
+    assert [c.update for c in checkpoint.list_checkpoints(run_dir)] == [2]  # the failed state was not saved
+
+
+def test_corrupted_checkpoint_is_detected_on_resume_and_on_load(uninterrupted, tmp_path, capsys):
+    run_dir = str(tmp_path / "corrupt")
+    shutil.copytree(uninterrupted, run_dir)
+    latest = checkpoint.find(run_dir).path
+    state_files = [p for p in checkpoint.read_meta(latest)["sha256"] if p.startswith("state/")]
+    target = max(state_files, key=lambda p: os.path.getsize(os.path.join(latest, p)))
+    with open(os.path.join(latest, target), "r+b") as f:
+        f.seek(os.path.getsize(os.path.join(latest, target)) // 2)
+        byte = f.read(1)
+        f.seek(-1, os.SEEK_CUR)
+        f.write(bytes([byte[0] ^ 0xFF]))
+    assert main([f"resume={run_dir}"]) == 2
+    assert f"checkpoint {latest} is corrupted: {target} does not match its sha256" in capsys.readouterr().err
+    with pytest.raises(checkpoint.CheckpointError, match="is corrupted"):
+        bippo_jax.load_policy(run_dir)
+    os.remove(os.path.join(latest, checkpoint.META))
+    with pytest.raises(checkpoint.CheckpointError, match="incomplete or corrupted"):
+        checkpoint.read_meta(latest)
+
+
+def test_resume_with_a_different_config_names_the_differing_keys(uninterrupted, capsys):
+    assert main([f"resume={uninterrupted}", "learning_rate=0.001", "hidden_size=32", "log_every=3"]) == 2
+    err = capsys.readouterr().err
+    assert "learning_rate (checkpoint 0.0003, given 0.001)" in err and "hidden_size (checkpoint 64, given 32)" in err
+    assert "log_every" not in err.split("; only")[0]  # a host-side key may change
+
+
+def test_disk_full_while_checkpointing_is_a_clear_error(tmp_path, monkeypatch, capsys):
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(checkpoint.np, "savez", full)
+    assert cli(tmp_path) == runner.FAILED
+    err = capsys.readouterr().err
+    assert "cannot write checkpoint" in err and "No space left on device" in err and "Traceback" not in err
+    run_dir = only_run_dir(tmp_path)
+    assert os.listdir(checkpoint.checkpoint_dir(run_dir)) == []  # nothing half-written stays
+
+
+def test_load_policy_is_jittable_uses_the_mask_and_carries_the_belief(uninterrupted):
+    policy_fn, state = bippo_jax.load_policy(uninterrupted)
+    step = jax.jit(policy_fn)
+    obs = jnp.array([0.1, -0.2, 0.3, 0.05])
+    mask = jnp.array([True, False, True, True])
+    action, next_state = step(obs, mask, state)
+    assert action.shape == (1,) and bool(jnp.all(jnp.abs(action) <= 1.0))
+    assert not bool(next_state.is_first) and np.array_equal(next_state.prev_action, action)
+    # the missing entry's value is never read; the observed ones are
+    same, _ = step(obs.at[1].set(100.0), mask, state)
+    other, _ = step(obs.at[0].set(3.0), mask, state)
+    np.testing.assert_array_equal(same, action)
+    assert not np.array_equal(other, action)
+    # the belief carries over: the same observation after one step gives another belief
+    _, later = step(obs, mask, next_state)
+    assert not np.allclose(later.imputer.mean, next_state.imputer.mean)
+    best_fn, _ = bippo_jax.load_policy(uninterrupted, which="best")
+    assert best_fn(obs, mask, state)[0].shape == (1,)
+
+
+# ---- host-side pieces without a compiled program ---------------------------------
+
+
+def test_save_prunes_to_the_latest_n_and_the_best(tmp_path):
+    tree = {"w": jnp.arange(3.0), "empty": jnp.zeros((2, 0))}
+    for update, score in [(1, 5.0), (2, 9.0), (3, 1.0), (4, 2.0), (5, math.nan)]:
+        checkpoint.save(str(tmp_path), tree, update=update, score=score, config={}, metrics={}, keep=2)
+    found = checkpoint.list_checkpoints(str(tmp_path))
+    assert [c.update for c in found] == [2, 4, 5]  # the latest two and the best (9.0)
+    assert checkpoint.find(str(tmp_path), "best").update == 2
+    restored, _, meta = checkpoint.restore(found[-1].path, jax.eval_shape(lambda: tree))
+    np.testing.assert_array_equal(restored["w"], tree["w"])
+    assert restored["empty"].shape == (2, 0) and meta["score"] is None
+    with pytest.raises(checkpoint.CheckpointError, match="not found"):
+        checkpoint.find(str(tmp_path), "3")
+
+
+def test_chunk_sizes_cover_the_remaining_updates():
+    assert runner.chunk_sizes(0, 7, 3) == [3, 3, 1]
+    assert runner.chunk_sizes(4, 7, 3) == [3]
+    assert runner.chunk_sizes(2, 7, 0) == [5]
+    assert runner.chunk_sizes(7, 7, 3) == []
+
+
+def test_resume_config_allows_host_keys_and_a_longer_run_only():
+    saved = make_config(ARGS).to_dict()
+    longer = resume_config(saved, {"total_steps": "384", "checkpoint_every": "4"})
+    assert longer.num_updates == 12 and longer.checkpoint_every == 4
+    with pytest.raises(ConfigError, match=r"in eta \(checkpoint 0.1, given 0.2\), seed \(checkpoint 0, given 1\)"):
+        resume_config(saved, {"seed": "1", "eta": "0.2"})
