@@ -30,7 +30,6 @@ from collections.abc import Mapping
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 SUBDIR = "checkpoints"
@@ -246,7 +245,7 @@ def restore(path: str, abstract_state: Any) -> tuple[Any, dict[str, np.ndarray],
         raise CheckpointError(f"checkpoint {path} does not fit this program's state: {e}") from None
     values = iter(jax.tree.leaves(restored))
     leaves, treedef = jax.tree.flatten(target)
-    state = treedef.unflatten([jnp.zeros(x.shape, x.dtype) if x.size == 0 else next(values) for x in leaves])
-    # Committed to the device like a jitted program's outputs, so that a program compiled for
-    # the fresh state serves the restored one too (an uncommitted leaf changes its signature).
-    return jax.device_put(state, sharding), metrics, meta
+    state = treedef.unflatten([np.zeros(x.shape, x.dtype) if x.size == 0 else np.asarray(next(values)) for x in leaves])
+    # Uncommitted to a device, like the outputs of the trainer's init: a program compiled for a
+    # fresh state then serves the restored one too (committed arguments change its signature).
+    return jax.device_put(state), metrics, meta

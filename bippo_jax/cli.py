@@ -1,9 +1,11 @@
 """``python -m bippo_jax.train key=value ...``: train, print progress, write a run folder.
 
 Every Config field is a key (``python -m bippo_jax.train help`` lists them with their
-defaults). Bad input exits with status 2 and a one-line message before anything compiles.
-The run folder holds ``config.json`` (the resolved config), ``metrics.csv`` (one row per
-seed and update) and ``params.msgpack`` (final parameters and normalizer statistics).
+defaults); ``resume=RUN_DIR`` continues a run from its latest checkpoint. Bad input exits
+with status 2 and a one-line message before anything compiles. The run folder holds
+``config.json`` (the resolved config), ``metrics.csv`` (one row per seed and update),
+TensorBoard event files, ``checkpoints/`` (full-state checkpoints) and ``params.msgpack``
+(final parameters and normalizer statistics); ``bippo_jax.runner`` runs the training.
 """
 
 from __future__ import annotations
