@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import math
 import os
 import sys
 import threading
@@ -103,10 +102,9 @@ class _Worker:
         return self._result["value"]
 
 
-def _in_background(fn: Callable[[], Any], heartbeat: str) -> Any:
-    """``fn()`` on a worker thread while ``heartbeat`` lines are printed; interruptible."""
-    with run_io.Heartbeat(heartbeat, HEARTBEAT_S):
-        return _Worker(fn).wait()
+def _compute(program: Callable[[TrainState], Any], state: TrainState) -> Any:
+    """One chunk, returned once its results are computed (not merely dispatched)."""
+    return jax.block_until_ready(program(state))
 
 
 def chunk_sizes(start: int, num_updates: int, every: int) -> list[int]:
@@ -116,10 +114,10 @@ def chunk_sizes(start: int, num_updates: int, every: int) -> list[int]:
     return [min(every, remaining - done) for done in range(0, remaining, every)]
 
 
-def _score(config: Config, metrics: dict[str, np.ndarray]) -> float:
+def _score(metrics: dict[str, np.ndarray]) -> float:
     """The checkpoint's score: the latest evaluation return, else training return (seed mean)."""
     name = "eval_return" if "eval_return" in metrics else "episode_return"
-    return float(np.mean(metrics[name][:, -1])) if metrics[name].size else math.nan
+    return float(np.mean(metrics[name][:, -1]))
 
 
 def _nonfinite_leaf(tree: Any) -> str:
@@ -164,7 +162,7 @@ class _Run:
             self.run_dir,
             self.state,
             update=self.update,
-            score=_score(self.config, self.history) if self.history else math.nan,
+            score=_score(self.history),
             config=self.config.to_dict(),
             metrics=self.history,
             keep=self.config.keep_checkpoints,
@@ -207,7 +205,11 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
     sizes = chunk_sizes(run.update, config.num_updates, config.checkpoint_every)
     progress = run_io.Progress(config.num_updates, config.steps_per_update, config.log_every)
     board = None
+    busy: _Worker | None = None  # the compilation or chunk running on a worker thread
     try:
+        if not sizes:
+            print(f"the run is already complete at update {run.update}", flush=True)
+            return _finish(run, 0.0, 0.0, 0)
         if config.tensorboard:
             board = run_io.TensorBoard(run_dir, purge_step=run.update * config.steps_per_update + 1)
 
@@ -222,17 +224,18 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
             flush=True,
         )
         start = time.perf_counter()
-        compiled = _in_background(compile_all, "still compiling")
+        with run_io.Heartbeat("still compiling", HEARTBEAT_S):
+            busy = _Worker(compile_all)
+            compiled = busy.wait()
         compile_s = time.perf_counter() - start
         print(f"compiled in {compile_s:.1f}s; training updates {run.update + 1}..{config.num_updates}", flush=True)
 
         program.relay.target = progress
         start = time.perf_counter()
-        chunk = None
         for n in sizes:
             first = run.update + 1
-            chunk = _Worker(functools.partial(lambda f, x: jax.block_until_ready(f(x)), compiled[n], run.state))
-            (new_state, metrics), interrupted = _wait_or_finish(chunk, first, first + n - 1)
+            busy = _Worker(functools.partial(_compute, compiled[n], run.state))
+            (new_state, metrics), interrupted = _wait_or_finish(busy, first, first + n - 1)
             metrics = {k: np.asarray(v) for k, v in metrics.items()}
             run.history = _concat(run.history, metrics)
             run.write_metrics()
@@ -268,9 +271,9 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
             file=sys.stderr,
             flush=True,
         )
-        if chunk is not None and not chunk.done.is_set():
-            # A second Ctrl-C left a chunk running in XLA on a worker thread; the interpreter's
-            # shutdown would abort under it, so leave at once (every file is written and closed).
+        if busy is not None and not busy.done.is_set():
+            # A Ctrl-C while compiling, or a second one, left XLA working on a worker thread; the
+            # interpreter's shutdown would abort under it, so leave at once (files are closed).
             if board is not None:
                 board.close()
             sys.stdout.flush()

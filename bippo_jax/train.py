@@ -75,19 +75,9 @@ class Batch(NamedTuple):
     targets: jax.Array
 
 
+LOSS_METRICS = ("policy_objective", "value_loss", "model_nll", "entropy", "approx_kl", "clip_fraction")
 METRIC_NAMES = (
-    "env_steps",
-    "episode_return",
-    "episodes",
-    "policy_objective",
-    "value_loss",
-    "model_nll",
-    "entropy",
-    "approx_kl",
-    "clip_fraction",
-    "imputation_mse",
-    "missing_fraction",
-    "grad_norm",
+    ("env_steps", "episode_return", "episodes") + LOSS_METRICS + ("imputation_mse", "missing_fraction", "grad_norm")
 )
 # Health flags (1.0 = every entry finite), checked on the host between chunks to name where a
 # NaN/Inf first appeared: the networks' parameters after the update, and the imputer state
@@ -97,18 +87,9 @@ EVAL_METRIC = "eval_return"  # present when config.eval_every > 0
 # The order in which one update computes its metrics (rollout, losses, new parameters,
 # evaluation): of several NaN/Inf in the same update, the first in this order came first.
 FAILURE_ORDER = (
-    "imputer_state_finite",
-    "imputation_mse",
-    "episode_return",
-    "policy_objective",
-    "value_loss",
-    "model_nll",
-    "entropy",
-    "approx_kl",
-    "clip_fraction",
-    "grad_norm",
-    "params_finite",
-    EVAL_METRIC,
+    ("imputer_state_finite", "imputation_mse", "episode_return")
+    + LOSS_METRICS
+    + ("grad_norm", "params_finite", EVAL_METRIC)
 )
 
 
