@@ -41,7 +41,7 @@ if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
 def __getattr__(name: str):
     # Imported on first use, so that importing bippo_jax sets the variable above before JAX loads.
     if name == "load_policy":
-        from bippo_jax.policy import load_policy
+        from bippo_jax.inference import load_policy
 
         return load_policy
     raise AttributeError(f"module 'bippo_jax' has no attribute {name!r}")

@@ -126,3 +126,8 @@ def test_readme_documents_every_config_key():
     readme = (pathlib.Path(__file__).parents[1] / "README.md").read_text()
     missing = [f.name for f in dataclasses.fields(Config) if f"| `{f.name}` |" not in readme]
     assert not missing, f"README's config table lacks {missing}"
+
+
+def test_resume_of_a_folder_without_checkpoints_is_a_clear_error(tmp_path, capsys):
+    assert main([f"resume={tmp_path}"]) == 2
+    assert f"resume={str(tmp_path)!r}: no checkpoint in {tmp_path}/checkpoints" in capsys.readouterr().err
