@@ -7,8 +7,10 @@
 missing slots, ``mask`` [D] is True where observed. The policy normalizes with the saved
 normalizer statistics, runs the method's imputer (BI-PPO: the belief filter with the
 learned transition model) and the actor, and returns the deterministic action (the policy
-mean) clipped to [−1, 1]. ``state`` carries the imputer's state (belief, last observed
-values, ...) and the previous action; start every episode from the returned initial state.
+mean, clipped to [−1, 1] or squashed by tanh as the run's ``policy`` does). ``state``
+carries the imputer's state (belief, last observed values, LSTM state, ...), the previous
+action and a PRNG key (for methods that draw, e.g. BMI's imputations); start every
+episode from the returned initial state.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from bippo_jax import checkpoint, normalization
+from bippo_jax import checkpoint, normalization, policy
 from bippo_jax.config import make_config
 from bippo_jax.methods.base import StepInput
 from bippo_jax.rollout import noise_variance
@@ -31,14 +33,18 @@ class PolicyState(NamedTuple):
     imputer: Any  # the method's state (BI-PPO: Belief(mean, cov) in normalized units)
     prev_action: jax.Array  # a_{t−1} [A] as sent to the environment (zeros at an episode start)
     is_first: jax.Array  # [] bool: the next observation is an episode's first
+    key: jax.Array  # PRNG key of the next step's draws (methods that sample, e.g. BMI)
 
 
 PolicyFn = Callable[[jax.Array, jax.Array, PolicyState], tuple[jax.Array, PolicyState]]
 
 
-def load_policy(run_dir: str, which: str = "latest", seed_index: int = 0) -> tuple[PolicyFn, PolicyState]:
+def load_policy(
+    run_dir: str, which: str = "latest", seed_index: int = 0, key: jax.Array | None = None
+) -> tuple[PolicyFn, PolicyState]:
     """``(policy_fn, initial_state)`` from the ``which`` checkpoint (``latest``, ``best`` or an
-    update number) of a run folder, for seed ``seed_index`` of a multi-seed run.
+    update number) of a run folder, for seed ``seed_index`` of a multi-seed run; ``key``
+    (default ``PRNGKey(0)``) seeds the draws of methods that sample.
 
     ``policy_fn(obs [D], mask [D], state) -> (action [A], state)`` is pure and jittable. The
     checkpoint's checksums are verified (CheckpointError if it is corrupted).
@@ -56,20 +62,23 @@ def load_policy(run_dir: str, which: str = "latest", seed_index: int = 0) -> tup
 
     def policy_fn(obs: jax.Array, mask: jax.Array, state: PolicyState) -> tuple[jax.Array, PolicyState]:
         mask = jnp.asarray(mask, bool)
+        k_step, k_next = jax.random.split(state.key)
         inp = StepInput(
             obs=normalization.normalize(norm, obs, mask),
             mask=mask,
             clean_obs=normalization.normalize(norm, obs),  # only the oracle `ppo` reads it: give it s_t
             prev_action=state.prev_action,
             is_first=state.is_first,
+            key=k_step,
         )
         imputer_state, out = agent.step(params, state.imputer, inp, noise_var)
-        action = jnp.clip(out.loc, -1.0, 1.0)
-        return action, PolicyState(imputer=imputer_state, prev_action=action, is_first=jnp.array(False))
+        action = policy.env_action(agent.actor_critic.policy, out.loc)
+        return action, PolicyState(imputer=imputer_state, prev_action=action, is_first=jnp.array(False), key=k_next)
 
     initial = PolicyState(
         imputer=agent.initial_state(params),
         prev_action=jnp.zeros((agent.action_dim,)),
         is_first=jnp.array(True),
+        key=jax.random.PRNGKey(0) if key is None else key,
     )
     return policy_fn, initial
