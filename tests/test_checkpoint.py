@@ -254,3 +254,25 @@ def test_resume_config_allows_host_keys_and_a_longer_run_only():
     assert longer.num_updates == 12 and longer.checkpoint_every == 4
     with pytest.raises(ConfigError, match=r"in eta \(checkpoint 0.1, given 0.2\), seed \(checkpoint 0, given 1\)"):
         resume_config(saved, {"seed": "1", "eta": "0.2"})
+
+
+def test_load_policy_serves_any_method_bmi_draws_from_the_carried_key(tmp_path):
+    """A checkpoint of an untrained BMI run (no training compile needed): the policy threads
+    its PRNG key into the step, so BMI's imputations of a missing entry follow the key."""
+    config = make_config({**ARGS, "method": "bmi", "policy": "tanh_gaussian", "num_imputations": 3})
+    program = runner.programs(runner.program_config(config))
+    keys = jax.random.split(jax.random.PRNGKey(config.seed), 1)
+    # initial parameters in an otherwise zero state: tracing init is cheap, compiling it (MJX) is not
+    zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(program.init, keys))
+    state = zeros._replace(params=jax.jit(jax.vmap(program.agent.init))(keys))
+    metrics = {"episode_return": np.zeros((1, 1))}
+    checkpoint.save(str(tmp_path), state, update=1, score=0.0, config=config.to_dict(), metrics=metrics, keep=1)
+    policy_fn, initial = bippo_jax.load_policy(str(tmp_path))
+    step = jax.jit(policy_fn)
+    obs, mask = jnp.array([0.1, -0.2, 0.3, 0.05]), jnp.array([True, False, True, True])
+    action, next_state = step(obs, mask, initial)
+    assert action.shape == (1,) and bool(jnp.all(jnp.abs(action) < 1.0))  # tanh-squashed
+    assert not np.array_equal(next_state.key, initial.key)
+    other, _ = step(obs, mask, initial._replace(key=jax.random.PRNGKey(1)))
+    assert not np.array_equal(other, action)  # another draw of the missing entry
+    np.testing.assert_array_equal(step(obs, mask, initial)[0], action)  # deterministic given the key
