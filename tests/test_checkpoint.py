@@ -148,19 +148,36 @@ def test_same_config_and_seed_give_the_same_metrics(uninterrupted, tmp_path):
     assert read(os.path.join(only_run_dir(tmp_path), "metrics.csv")) == read(os.path.join(uninterrupted, "metrics.csv"))
 
 
-def test_nan_in_the_beliefs_stops_the_run_naming_it_and_keeps_the_last_good_checkpoint(
-    uninterrupted, abstract_state, tmp_path, capsys
+def _poison_beliefs(state):
+    beliefs = state.env.agent_state
+    return state._replace(env=state.env._replace(agent_state=beliefs._replace(mean=beliefs.mean * jnp.nan)))
+
+
+def _poison_value_head(state):
+    params = jax.tree_util.tree_map_with_path(
+        lambda path, x: x * jnp.inf if "value_head" in jax.tree_util.keystr(path) else x, state.params
+    )
+    return state._replace(params=params)
+
+
+@pytest.mark.parametrize(
+    "poison, named",
+    [
+        (_poison_beliefs, "the imputer state (BI-PPO's beliefs) carried by the rollout"),
+        (_poison_value_head, "policy_objective"),  # V = Inf: the advantages, so the first loss, are NaN
+    ],
+)
+def test_nan_or_inf_stops_the_run_naming_where_it_first_appeared_and_keeps_the_last_good_checkpoint(
+    poison, named, uninterrupted, abstract_state, tmp_path, capsys
 ):
     run_dir = copy_truncated(uninterrupted, tmp_path / "nan", keep_update=2)
     (good,) = checkpoint.list_checkpoints(run_dir)
     state, metrics, meta = checkpoint.restore(good.path, abstract_state)
-    beliefs = state.env.agent_state
-    poisoned = state._replace(env=state.env._replace(agent_state=beliefs._replace(mean=beliefs.mean * jnp.nan)))
     shutil.rmtree(good.path)
-    checkpoint.save(run_dir, poisoned, update=2, score=0.0, config=meta["config"], metrics=metrics, keep=10)
+    checkpoint.save(run_dir, poison(state), update=2, score=0.0, config=meta["config"], metrics=metrics, keep=10)
     assert main([f"resume={run_dir}"]) == runner.FAILED
     err = capsys.readouterr().err
-    assert "the imputer state (BI-PPO's beliefs) carried by the rollout is NaN/Inf first at update 3" in err, err
+    assert f"{named} is NaN/Inf first at update 3 (env step 96)" in err, err
     assert "the last good checkpoint is" in err and "ckpt_000002" in err and "Traceback" not in err
     assert [c.update for c in checkpoint.list_checkpoints(run_dir)] == [2]  # the failed state was not saved
 
