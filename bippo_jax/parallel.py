@@ -23,6 +23,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from bippo_jax.config import ConfigError
+
 AXIS = "data"
 _DISTRIBUTED_VARIABLES = ("JAX_COORDINATOR_ADDRESS", "SLURM_JOB_ID", "OMPI_COMM_WORLD_SIZE")
 
@@ -35,14 +37,19 @@ def initialize_distributed() -> bool:
     return True
 
 
-def resolve_num_devices(requested: int) -> int:
-    """``num_devices`` of the config: 0 = every device JAX sees (all hosts), else that many."""
+def resolve_num_devices(requested: int, num_envs: int) -> int:
+    """``num_devices`` of the config (0 = every device JAX sees, on all hosts), checked
+    against the devices there are and against ``num_envs``, which must split evenly."""
     available = jax.device_count()
-    if requested == 0:
-        return available
     if requested > available:
-        raise ValueError(f"num_devices={requested}: only {available} device(s) available ({jax.devices()[0].platform})")
-    return requested
+        raise ConfigError(f"num_devices={requested}: only {available} {jax.devices()[0].platform} device(s) available")
+    num_devices = requested or available
+    if num_envs % num_devices:
+        raise ConfigError(
+            f"num_envs={num_envs} does not split over num_devices={num_devices} devices; "
+            "choose a num_envs divisible by the device count"
+        )
+    return num_devices
 
 
 def make_mesh(num_devices: int) -> Mesh:

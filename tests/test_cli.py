@@ -31,6 +31,10 @@ BAD_INPUTS = [
     (["env=swimmer", "backend=mjx"], "backend='mjx' has no swimmer"),
     (["eta"], "argument 'eta' is not of the form key=value"),
     (["share_first_layer=maybe"], "expected a boolean"),
+    (["num_devices=2"], "num_devices=2: only 1 cpu device(s) available"),
+    (["num_devices=-1"], "num_devices=-1: must be an integer >= 0"),
+    (["policy=beta"], "policy='beta' is unknown; allowed: gaussian, tanh_gaussian"),
+    (["method=bmi", "num_imputations=0"], "num_imputations=0: must be a positive integer"),
 ]
 
 
@@ -126,3 +130,8 @@ def test_readme_documents_every_config_key():
     readme = (pathlib.Path(__file__).parents[1] / "README.md").read_text()
     missing = [f.name for f in dataclasses.fields(Config) if f"| `{f.name}` |" not in readme]
     assert not missing, f"README's config table lacks {missing}"
+
+
+def test_resume_of_a_folder_without_checkpoints_is_a_clear_error(tmp_path, capsys):
+    assert main([f"resume={tmp_path}"]) == 2
+    assert f"resume={str(tmp_path)!r}: no checkpoint in {tmp_path}/checkpoints" in capsys.readouterr().err
