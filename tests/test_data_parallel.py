@@ -49,8 +49,8 @@ print("RESULT" + json.dumps(out))
 def test_four_devices_train_what_one_device_trains():
     import numpy as np
 
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    env = dict(os.environ)  # keeps conftest's XLA_FLAGS, adds the device split
+    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4".strip()
     result = subprocess.run([sys.executable, "-c", PROGRAM], env=env, capture_output=True, text=True, timeout=800)
     assert result.returncode == 0, result.stderr[-3000:]
     (line,) = [x for x in result.stdout.splitlines() if x.startswith("RESULT")]
