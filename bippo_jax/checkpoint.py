@@ -114,7 +114,10 @@ def save(
         _remove_partial(root)
         os.makedirs(tmp)
         ocp, checkpointer = _checkpointer()
-        checkpointer.save(os.path.join(tmp, "state"), args=ocp.args.StandardSave(_without_empty(state)))
+        # orbax accepts absolute paths only (a relative out_dir, e.g. the default "runs", is fine)
+        checkpointer.save(
+            os.path.abspath(os.path.join(tmp, "state")), args=ocp.args.StandardSave(_without_empty(state))
+        )
         np.savez(os.path.join(tmp, "metrics.npz"), **{k: np.asarray(v) for k, v in metrics.items()})
         meta = {
             "format": FORMAT_VERSION,
@@ -238,7 +241,7 @@ def restore(path: str, abstract_state: Any) -> tuple[Any, dict[str, np.ndarray],
     ocp, checkpointer = _checkpointer()
     try:
         args = ocp.args.StandardRestore(_without_empty(target))
-        restored = checkpointer.restore(os.path.join(path, "state"), args=args)
+        restored = checkpointer.restore(os.path.abspath(os.path.join(path, "state")), args=args)
         with np.load(os.path.join(path, "metrics.npz")) as data:
             metrics = {k: data[k] for k in data.files}
     except Exception as e:  # the files matched their checksums, so the structure differs

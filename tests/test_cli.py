@@ -90,6 +90,7 @@ def test_help_lists_every_key():
 
 
 def test_tiny_cli_run_writes_config_metrics_and_params(tmp_path):
+    """Run from tmp_path with a relative out_dir, as ``make train`` does (orbax needs absolute paths)."""
     result = subprocess.run(
         [
             sys.executable,
@@ -104,15 +105,18 @@ def test_tiny_cli_run_writes_config_metrics_and_params(tmp_path):
             "update_epochs=1",
             "episode_length=50",
             "log_every=1",
-            f"out_dir={tmp_path}",
+            "checkpoint_every=2",
+            "out_dir=runs",
         ],
         capture_output=True,
         text=True,
         timeout=600,
+        cwd=tmp_path,
     )
     assert result.returncode == 0, result.stderr[-3000:]
     assert "compiling" in result.stdout and "update     4/4" in result.stdout and "steps/s" in result.stdout
-    (run_dir,) = [tmp_path / d for d in os.listdir(tmp_path)]
+    (run_dir,) = [tmp_path / "runs" / d for d in os.listdir(tmp_path / "runs")]
+    assert sorted(os.listdir(run_dir / "checkpoints")) == ["ckpt_000002", "ckpt_000004"]
     config = json.loads((run_dir / "config.json").read_text())
     assert config["method"] == "ppo" and config["num_envs"] == 8
     with open(run_dir / "metrics.csv") as f:
