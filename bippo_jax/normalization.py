@@ -53,3 +53,8 @@ def normalize(stats: NormStats, values: jax.Array, mask: jax.Array | None = None
     """(x − mean) / std, with zeros kept in missing slots when a mask is given."""
     z = (values - stats.mean) / std(stats)
     return z if mask is None else jnp.where(mask, z, 0.0)
+
+
+def renormalize(values: jax.Array, old: NormStats, new: NormStats) -> jax.Array:
+    """z' = (m_old + s_old z − m_new) / s_new: the same raw value in the new statistics' units."""
+    return (old.mean + std(old) * values - new.mean) / std(new)

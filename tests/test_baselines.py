@@ -50,7 +50,7 @@ def test_fill_adjacent_carries_the_last_observed_value_and_resets_at_episode_sta
     ]
     for obs, mask, first, want in steps:
         state, out = fa.step({}, state, step_input(obs, mask, first), NOISE_VAR, no_first_layer)
-        np.testing.assert_array_equal(out.imputation.state if hasattr(out, "imputation") else out.state, want)
+        np.testing.assert_array_equal(out.state, want)
         np.testing.assert_array_equal(state, want)
 
 

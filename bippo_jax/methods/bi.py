@@ -111,7 +111,6 @@ class BeliefImputer:
 
     def renormalize(self, state: Belief, old, new):
         """z' = (m_old + s_old z − m_new) / s_new and Σ' = r Σ rᵀ with r = s_old / s_new."""
-        old_std, new_std = normalization.std(old), normalization.std(new)
-        ratio = old_std / new_std
-        mean = (old.mean + old_std * state.mean - new.mean) / new_std
+        ratio = normalization.std(old) / normalization.std(new)
+        mean = normalization.renormalize(state.mean, old, new)
         return Belief(mean=mean, cov=state.cov * ratio[:, None] * ratio[None, :])

@@ -21,8 +21,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from bippo_jax import normalization
 from bippo_jax.methods.base import Imputation, StepInput
-from bippo_jax.methods.fill_adjacent import affine_renormalize
 from bippo_jax.networks import StatePredictor
 
 
@@ -53,4 +53,4 @@ class ExceptionImputer:
         return imputed, Imputation(state=shown, extra=empty, imputed=shown, loss=loss)
 
     def renormalize(self, state, old, new):
-        return affine_renormalize(state, old, new)
+        return normalization.renormalize(state, old, new)

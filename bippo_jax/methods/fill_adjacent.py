@@ -19,11 +19,6 @@ from bippo_jax import normalization
 from bippo_jax.methods.base import Imputation, StepInput
 
 
-def affine_renormalize(values, old, new):
-    """z' = (m_old + s_old z − m_new) / s_new: the same raw value in the new coordinates."""
-    return (old.mean + normalization.std(old) * values - new.mean) / normalization.std(new)
-
-
 @dataclasses.dataclass(frozen=True)
 class FillAdjacentImputer:
     name: str = "fa"
@@ -42,4 +37,4 @@ class FillAdjacentImputer:
         return imputed, Imputation(state=imputed, extra=empty, imputed=imputed, loss=jnp.zeros((), imputed.dtype))
 
     def renormalize(self, state, old, new):
-        return affine_renormalize(state, old, new)
+        return normalization.renormalize(state, old, new)
