@@ -33,6 +33,7 @@ BELIEF_FEATURES = ("mean", "diag", "cholesky")
 BACKENDS = ("auto", "mjx", "generalized", "positional", "spring")
 PRESETS = ("auto", "cpu", "paper", "gpu")
 POLICIES = ("gaussian", "tanh_gaussian")  # bippo_jax.policy.POLICIES (config imports no JAX)
+ACTIVATIONS = ("tanh", "swish")  # bippo_jax.networks.ACTIVATIONS
 
 
 class ConfigError(ValueError):
@@ -70,6 +71,10 @@ class Config:
       policy: ``gaussian`` (state-independent std, actions clipped to [−1, 1]: the
         paper's Baselines PPO) or ``tanh_gaussian`` (state-dependent std, tanh-squashed
         actions: Brax's PPO); see ``bippo_jax.policy``.
+      policy_layers, value_layers: hidden layers from the state to the policy / value
+        output, the first included (paper: 2; Brax's Ant: 4 and 5).
+      value_hidden_size: units of the value network's own layers (0 = hidden_size; Brax's
+        Ant: 256, with hidden_size 32). activation: ``tanh`` (paper) or ``swish`` (Brax).
     PPO and the joint objective J = −L_policy + λv·L_value − λp·L_model
       learning_rate, adam_eps, max_grad_norm, gamma, gae_lambda, clip_eps,
       entropy_coef, value_coef (λv), model_coef (λp), reward_scaling (rewards are
@@ -122,6 +127,10 @@ class Config:
     share_first_layer: bool = True
     init_log_std: float = -0.5
     policy: str = "gaussian"
+    policy_layers: int = 2
+    value_layers: int = 2
+    value_hidden_size: int = 0
+    activation: str = "tanh"
 
     learning_rate: float = 3e-4
     adam_eps: float = 1e-5
@@ -344,6 +353,7 @@ def validate(config: Config) -> None:
     _choice("mechanism", c.mechanism, MECHANISMS)
     _choice("belief_features", c.belief_features, BELIEF_FEATURES)
     _choice("policy", c.policy, POLICIES)
+    _choice("activation", c.activation, ACTIVATIONS)
     _choice("backend", c.backend, BACKENDS)
     if c.env == "swimmer" and c.resolved_backend == "mjx":
         raise ConfigError("backend='mjx' has no swimmer in Brax; use backend=generalized")
@@ -367,6 +377,8 @@ def validate(config: Config) -> None:
         "num_imputations",
         "lstm_size",
         "keep_checkpoints",
+        "policy_layers",
+        "value_layers",
     ):
         value = getattr(c, key)
         if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
@@ -383,6 +395,8 @@ def validate(config: Config) -> None:
         value = getattr(c, key)
         if not value >= 0:
             raise ConfigError(f"{key}={value}: must be >= 0")
+    if not isinstance(c.value_hidden_size, int) or c.value_hidden_size < 0:
+        raise ConfigError(f"value_hidden_size={c.value_hidden_size!r}: must be an integer >= 0 (0 = hidden_size)")
     if not isinstance(c.eval_every, int) or c.eval_every < 0:
         raise ConfigError(f"eval_every={c.eval_every!r}: must be an integer >= 0 (0 = no evaluation)")
     if not isinstance(c.num_devices, int) or c.num_devices < 0:

@@ -1,10 +1,15 @@
 """Flax networks: the actor-critic and the transition network (paper §"Learning Transition Model").
 
-All networks have two hidden layers of ``hidden`` units (tanh) and, as in the paper, share
-their first layer: it reads the (imputed or believed) state, and each head's second layer
+By default all networks have two hidden layers of ``hidden`` units (tanh) and, as in the
+paper, share their first layer: it reads the (imputed or believed) state, and each head's second layer
 reads that shared feature together with its own extra input — the belief's uncertainty
 features for the policy and value, the action for the transition network. So the
 transition network is f(μ_t, a_t) exactly, and the policy is π(μ_t, Σ_t).
+
+The actor-critic can also be made deeper and wider per head, with another activation
+(``policy_layers``, ``value_layers``, ``value_hidden``, ``activation``), to match e.g. Brax's
+Ant networks (policy 4×32, value 5×256, swish); the extra input always joins at the second
+hidden layer, so a depth of 2 is the paper's shape.
 
 Networks know shapes, not tasks. Everything works on one unbatched input.
 """
@@ -18,31 +23,39 @@ import numpy as np
 
 from bippo_jax.policy import log_std_from_raw
 
+ACTIVATIONS = {"tanh": jnp.tanh, "swish": jax.nn.swish}  # config.ACTIVATIONS names these
+
 
 def _dense(features: int, scale: float, name: str | None = None) -> nn.Dense:
     return nn.Dense(features, kernel_init=nn.initializers.orthogonal(scale), name=name)
 
 
 class Torso(nn.Module):
-    """First hidden layer: tanh(W s + b)."""
+    """First hidden layer: φ(W s + b), φ = tanh (or swish)."""
 
     hidden: int
+    activation: str = "tanh"
 
     @nn.compact
     def __call__(self, state: jax.Array) -> jax.Array:
-        return jnp.tanh(_dense(self.hidden, np.sqrt(2.0))(state))
+        return ACTIVATIONS[self.activation](_dense(self.hidden, np.sqrt(2.0))(state))
 
 
 class Head(nn.Module):
-    """Second hidden layer on [shared feature, extra input], then a linear output."""
+    """``layers`` hidden layers, the first on [shared feature, extra input], then a linear output."""
 
     hidden: int
     out: int
     out_scale: float
+    layers: int = 1
+    activation: str = "tanh"
 
     @nn.compact
     def __call__(self, feature: jax.Array, extra: jax.Array) -> jax.Array:
-        h = jnp.tanh(_dense(self.hidden, np.sqrt(2.0))(jnp.concatenate([feature, extra], -1)))
+        act = ACTIVATIONS[self.activation]
+        h = jnp.concatenate([feature, extra], -1)
+        for _ in range(self.layers):
+            h = act(_dense(self.hidden, np.sqrt(2.0))(h))
         return _dense(self.out, self.out_scale)(h)
 
 
@@ -74,9 +87,12 @@ class ActorCritic(nn.Module):
     """Gaussian policy over u, N(loc, diag(exp(log_std))²), and value V(s, extra).
 
     ``share_first_layer``: one Torso feeds both heads (the paper); otherwise each head has
-    its own. ``policy`` (see ``bippo_jax.policy``): ``gaussian`` has a state-independent
-    log standard deviation parameter (as in PPO's reference implementation), initialized
-    to ``init_log_std``; ``tanh_gaussian`` has the policy head output it too (Brax's PPO).
+    its own. ``policy_layers``/``value_layers`` count the hidden layers from the state to
+    each output (first layer included; 2 in the paper), ``value_hidden`` is the width of
+    the value network's own layers (0 = ``hidden``). ``policy`` (see ``bippo_jax.policy``):
+    ``gaussian`` has a state-independent log standard deviation parameter (as in PPO's
+    reference implementation), initialized to ``init_log_std``; ``tanh_gaussian`` has the
+    policy head output it too (Brax's PPO).
     """
 
     action_dim: int
@@ -84,14 +100,20 @@ class ActorCritic(nn.Module):
     share_first_layer: bool = True
     init_log_std: float = -0.5
     policy: str = "gaussian"
+    policy_layers: int = 2
+    value_layers: int = 2
+    value_hidden: int = 0
+    activation: str = "tanh"
 
     def setup(self):
-        self.torso = Torso(self.hidden)
+        value_hidden = self.value_hidden or self.hidden
+        self.torso = Torso(self.hidden, self.activation)
         if not self.share_first_layer:
-            self.value_torso = Torso(self.hidden)
+            self.value_torso = Torso(value_hidden, self.activation)
         state_dependent = self.policy == "tanh_gaussian"
-        self.policy_head = Head(self.hidden, self.action_dim * (2 if state_dependent else 1), 0.01)
-        self.value_head = Head(self.hidden, 1, 1.0)
+        policy_out = self.action_dim * (2 if state_dependent else 1)
+        self.policy_head = Head(self.hidden, policy_out, 0.01, self.policy_layers - 1, self.activation)
+        self.value_head = Head(value_hidden, 1, 1.0, self.value_layers - 1, self.activation)
         if not state_dependent:
             self.log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,))
 

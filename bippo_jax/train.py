@@ -110,6 +110,10 @@ def make_agent(config: Config, obs_dim: int, action_dim: int) -> Agent:
         share_first_layer=config.share_first_layer,
         init_log_std=config.init_log_std,
         policy=config.policy,
+        policy_layers=config.policy_layers,
+        value_layers=config.value_layers,
+        value_hidden=config.value_hidden_size,
+        activation=config.activation,
     )
     return Agent(imputer=make_imputer(config), actor_critic=actor_critic, obs_dim=obs_dim, action_dim=action_dim)
 

@@ -1,0 +1,200 @@
+"""Several training runs on one GPU: compiled side by side, timed one at a time.
+
+    python -m experiments.variants --suite ant_ppo --steps 8000000 --out $OUT/ant_ppo
+    python -m experiments.variants --suite methods --steps 6000000 --set policy=tanh_gaussian --out $OUT/methods
+
+Each run is a worker process. Compilation is CPU work (tracing the MJX step in Python,
+then XLA), ~100 s per Ant program on a fresh GPU machine, so the workers compile
+concurrently; then each takes an exclusive file lock for its compiled call, so the GPU
+runs one training program at a time and every steps/s figure is that of an unshared
+device. Total wall time ≈ the slowest compile + the sum of the training times.
+
+Suites (on top of the ``gpu`` preset, Brax's Ant sample layout, evaluated as Brax
+evaluates: one full episode in each of 128 fresh envs, sampled actions, every 3 updates):
+  ``ant_ppo``: the oracle ``ppo`` on clean Ant under the PPO differences left between us
+    and Brax's PPO (issue 2): the policy parameterization, the entropy bonus, Brax's
+    network shapes (policy 4×32, value 5×256, swish).
+  ``methods``: every method on Ant under the paper's MAR corruption η = 0.3, σ = 1, same
+    budget and seed (issue 3); the oracle ``ppo`` sees clean observations.
+``--set KEY=VALUE`` applies to every run of the suite; ``--only a,b`` picks runs by name.
+
+Writes ``<name>_curve.csv`` (eval reward and training-episode return vs env steps) and
+``<name>.json`` per run, ``summary.json`` (device, jax version, date, configs), and prints a
+table of the evaluation reward at a few step counts, the final and best, steps/s and
+compile time last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import fcntl
+import json
+import os
+import subprocess
+import sys
+import time
+
+BRAX_NETWORKS = dict(activation="swish", hidden_size=32, policy_layers=4, value_hidden_size=256, value_layers=5)
+SUITES: dict[str, dict[str, dict]] = {
+    "ant_ppo": {
+        "ppo": {},
+        "ppo_tanh": dict(policy="tanh_gaussian"),
+        "ppo_entropy0": dict(entropy_coef=0.0),
+        "ppo_braxnet": dict(BRAX_NETWORKS),
+        "ppo_braxnet_tanh": dict(BRAX_NETWORKS, policy="tanh_gaussian"),
+        "ppo_braxnet_entropy0": dict(BRAX_NETWORKS, entropy_coef=0.0),
+    },
+    "methods": {
+        name: dict(method=name, mechanism="mar", eta=0.3) for name in ("bi", "ei", "dr", "adr", "bmi", "fa", "zero")
+    }
+    | {"ppo": dict(method="ppo", eta=0.0)},
+}
+REPORT_AT = (2_000_000, 4_000_000, 6_000_000, 8_000_000)
+
+
+def base_overrides(steps: int) -> dict:
+    """The gpu preset at 8,192-step evaluation spacing, evaluated as Brax evaluates."""
+    return dict(
+        preset="gpu",
+        env="ant",
+        total_steps=steps,
+        sigma=1.0,
+        eval_every=3,
+        num_eval_envs=128,
+        deterministic_eval=False,
+    )
+
+
+def worker(name: str, overrides: dict, out: str, lock_path: str) -> None:
+    import jax
+    import numpy as np
+
+    from bippo_jax.config import make_config
+    from bippo_jax.run_io import Progress, best_episode_return
+    from bippo_jax.train import make_train
+    from experiments.brax_reference import write_curve
+
+    config = make_config(overrides)
+    progress = Progress(config.num_updates, config.steps_per_update, config.log_every)
+    train_fn = make_train(config, progress_fn=progress)
+    key = jax.random.PRNGKey(config.seed)
+    start = time.perf_counter()
+    compiled = train_fn.lower(key).compile()
+    compile_s = time.perf_counter() - start
+    print(f"[{name}] compiled in {compile_s:.1f} s; waiting for the device", flush=True)
+    with open(lock_path, "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        start = time.perf_counter()
+        _, metrics = compiled(key)
+        metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))
+        train_s = time.perf_counter() - start
+        fcntl.flock(lock, fcntl.LOCK_UN)
+    progress.flush()
+    write_curve(f"{out}/{name}_curve.csv", metrics["env_steps"], metrics["eval_return"], metrics["episode_return"])
+    steps = config.num_updates * config.steps_per_update
+    result = {
+        "name": name,
+        "config": config.to_dict(),
+        "env_steps": steps,
+        "compile_s": compile_s,
+        "train_s": train_s,
+        "steps_per_s": steps / train_s,
+        "eval_steps": metrics["env_steps"].tolist(),
+        "eval_reward": metrics["eval_return"].tolist(),
+        "final_reward": float(metrics["eval_return"][-1]),
+        "best_reward": float(metrics["eval_return"].max()),
+        "best_train_episode_return": best_episode_return(metrics),
+        "final_imputation_mse": float(metrics["imputation_mse"][-1]),
+        "finite": bool(all(np.all(np.isfinite(v)) for v in metrics.values())),
+    }
+    with open(f"{out}/{name}.json", "w") as f:
+        json.dump(result, f, indent=2)
+
+
+def reward_at(result: dict, steps: int) -> float:
+    """The eval reward of the last evaluation at or before ``steps`` (NaN if none)."""
+    pairs = [(s, r) for s, r in zip(result["eval_steps"], result["eval_reward"], strict=True) if s <= steps]
+    return pairs[-1][1] if pairs else float("nan")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--suite", choices=sorted(SUITES), required=True)
+    parser.add_argument("--steps", type=int, default=8_000_000)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--only", default="", help="comma-separated run names of the suite (default: all)")
+    parser.add_argument("--timeout", type=float, default=560.0, help="seconds before unfinished workers are killed")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
+    parser.add_argument("--overrides", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    lock_path = os.path.join(args.out, ".device.lock")
+    if args.worker:
+        worker(args.worker, json.loads(args.overrides), args.out, lock_path)
+        return
+
+    from bippo_jax.config import make_config, parse_overrides
+
+    runs = SUITES[args.suite]
+    names = [n for n in args.only.split(",") if n] or list(runs)
+    unknown = [n for n in names if n not in runs]
+    if unknown:
+        parser.error(f"--only {','.join(unknown)}: not in suite {args.suite!r}; allowed: {', '.join(runs)}")
+    os.makedirs(args.out, exist_ok=True)
+    extra = parse_overrides(args.set)
+    overrides = {n: {**base_overrides(args.steps), **runs[n], **extra} for n in names}
+    for n in names:
+        make_config(overrides[n])  # a bad key fails here, before any worker compiles
+    started = time.perf_counter()
+    procs = {}
+    for n in names:
+        log = open(os.path.join(args.out, f"{n}.log"), "w")
+        cmd = [sys.executable, "-u", "-m", "experiments.variants", "--suite", args.suite, "--out", args.out]
+        cmd += ["--worker", n, "--overrides", json.dumps(overrides[n])]
+        procs[n] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log)
+    for n, (proc, log) in procs.items():
+        left = args.timeout - (time.perf_counter() - started)
+        try:
+            proc.wait(timeout=max(left, 1.0))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            print(f"{n}: killed after {args.timeout:.0f} s", flush=True)
+        log.close()
+    import jax
+
+    summary = {
+        "suite": args.suite,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "device": jax.devices()[0].device_kind,
+        "jax": jax.__version__,
+        "git_commit": os.environ.get("GIT_COMMIT", "unknown"),
+        "wall_s": time.perf_counter() - started,
+        "runs": [],
+    }
+    for n in names:
+        path = os.path.join(args.out, f"{n}.json")
+        if os.path.exists(path):
+            with open(path) as f:
+                summary["runs"].append(json.load(f))
+        else:
+            summary["runs"].append({"name": n, "error": f"no result (see {n}.log)"})
+    with open(os.path.join(args.out, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    wall = summary["wall_s"]
+    print(f"\n{summary['device']}, jax {summary['jax']}, suite {args.suite}, {args.steps:,} steps, wall {wall:.0f} s")
+    header = "".join(f"{f'@{s / 1e6:g}M':>9}" for s in REPORT_AT if s <= args.steps)
+    print(f"{'run':<22}{header}{'final':>9}{'best':>9}{'steps/s':>10}{'compile':>9}")
+    for r in summary["runs"]:
+        if "error" in r:
+            print(f"{r['name']:<22} {r['error']}")
+            continue
+        at = "".join(f"{reward_at(r, s):>9.1f}" for s in REPORT_AT if s <= args.steps)
+        print(
+            f"{r['name']:<22}{at}{r['final_reward']:>9.1f}{r['best_reward']:>9.1f}"
+            f"{r['steps_per_s']:>10,.0f}{r['compile_s']:>9.0f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
