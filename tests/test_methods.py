@@ -119,3 +119,35 @@ def test_uncertainty_features_for_each_belief_features_choice():
     np.testing.assert_allclose(uncertainty_features("cholesky", cov), chol[np.tril_indices(2)], rtol=1e-5)
     for kind in ("mean", "diag", "cholesky"):
         assert uncertainty_features(kind, cov).shape == (belief_feature_dim(kind, 2),)
+
+
+def test_actor_critic_depth_width_and_activation_follow_the_config():
+    """Brax's Ant shapes: policy 4 hidden layers of 32, value 5 of 256, swish; the paper's
+    default stays 2×64 tanh with the extra (uncertainty) input joining at the second layer."""
+    config = make_config(
+        {"activation": "swish", "hidden_size": 32, "policy_layers": 4, "value_layers": 5, "value_hidden_size": 256}
+        | {"share_first_layer": False, "method": "ppo"}
+    )
+    params = make_agent(config, D, A).init(jax.random.PRNGKey(0))["actor_critic"]["params"]
+    policy = [params["torso"]["Dense_0"]["kernel"].shape] + [
+        params["policy_head"][f"Dense_{i}"]["kernel"].shape for i in range(4)
+    ]
+    value = [params["value_torso"]["Dense_0"]["kernel"].shape] + [
+        params["value_head"][f"Dense_{i}"]["kernel"].shape for i in range(5)
+    ]
+    assert policy == [(D, 32), (32, 32), (32, 32), (32, 32), (32, A)]
+    assert value == [(D, 256)] + [(256, 256)] * 4 + [(256, 1)]
+
+    paper = ActorCritic(action_dim=A)
+    extra = jnp.ones(3)
+    p = paper.init(jax.random.PRNGKey(0), jnp.zeros(D), extra)["params"]
+    assert p["policy_head"]["Dense_0"]["kernel"].shape == (64 + 3, 64)
+    assert set(p["policy_head"]) == {"Dense_0", "Dense_1"}
+    # By hand: value = W2 tanh(W1 [tanh(W0 s + b0), e] + b1) + b2.
+    s = jnp.arange(D, dtype=jnp.float32) / D
+    t, v = p["torso"]["Dense_0"], p["value_head"]
+    h = jnp.tanh(
+        jnp.concatenate([jnp.tanh(s @ t["kernel"] + t["bias"]), extra]) @ v["Dense_0"]["kernel"] + v["Dense_0"]["bias"]
+    )
+    want = (h @ v["Dense_1"]["kernel"] + v["Dense_1"]["bias"])[0]
+    np.testing.assert_allclose(paper.apply({"params": p}, s, extra)[2], want, rtol=1e-5)
