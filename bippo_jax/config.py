@@ -75,6 +75,8 @@ class Config:
         output, the first included (paper: 2; Brax's Ant: 4 and 5).
       value_hidden_size: units of the value network's own layers (0 = hidden_size; Brax's
         Ant: 256, with hidden_size 32). activation: ``tanh`` (paper) or ``swish`` (Brax).
+      model_hidden_size: units of BI's transition network and EI's predictor (0 =
+        hidden_size); with a shared first layer it must equal hidden_size.
     PPO and the joint objective J = −L_policy + λv·L_value − λp·L_model
       learning_rate, adam_eps, max_grad_norm, gamma, gae_lambda, clip_eps,
       entropy_coef, value_coef (λv), model_coef (λp), reward_scaling (rewards are
@@ -131,6 +133,7 @@ class Config:
     value_layers: int = 2
     value_hidden_size: int = 0
     activation: str = "tanh"
+    model_hidden_size: int = 0
 
     learning_rate: float = 3e-4
     adam_eps: float = 1e-5
@@ -180,6 +183,11 @@ class Config:
     @property
     def num_sequences(self) -> int:
         return self.num_envs * (self.unroll_length // self.seq_len)
+
+    @property
+    def model_hidden(self) -> int:
+        """Units of the learned dynamics models (BI's transition network, EI's predictor)."""
+        return self.model_hidden_size or self.hidden_size
 
     @property
     def resolved_backend(self) -> str:
@@ -395,8 +403,16 @@ def validate(config: Config) -> None:
         value = getattr(c, key)
         if not value >= 0:
             raise ConfigError(f"{key}={value}: must be >= 0")
-    if not isinstance(c.value_hidden_size, int) or c.value_hidden_size < 0:
-        raise ConfigError(f"value_hidden_size={c.value_hidden_size!r}: must be an integer >= 0 (0 = hidden_size)")
+    for key in ("value_hidden_size", "model_hidden_size"):
+        value = getattr(c, key)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise ConfigError(f"{key}={value!r}: must be an integer >= 0 (0 = hidden_size)")
+    if c.share_first_layer and c.model_hidden_size not in (0, c.hidden_size):
+        raise ConfigError(
+            f"model_hidden_size={c.model_hidden_size} with share_first_layer=True: the transition network "
+            f"shares the policy's first layer of hidden_size={c.hidden_size} units; set share_first_layer=false "
+            "or model_hidden_size=0"
+        )
     if not isinstance(c.eval_every, int) or c.eval_every < 0:
         raise ConfigError(f"eval_every={c.eval_every!r}: must be an integer >= 0 (0 = no evaluation)")
     if not isinstance(c.num_devices, int) or c.num_devices < 0:

@@ -35,7 +35,9 @@ import subprocess
 import sys
 import time
 
-BRAX_NETWORKS = dict(activation="swish", hidden_size=32, policy_layers=4, value_hidden_size=256, value_layers=5)
+BRAX_NETWORKS = dict(
+    activation="swish", hidden_size=32, policy_layers=4, value_hidden_size=256, value_layers=5, model_hidden_size=64
+)
 SUITES: dict[str, dict[str, dict]] = {
     "ant_ppo": {
         "ppo": {},

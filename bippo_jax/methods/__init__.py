@@ -15,7 +15,7 @@ def make_imputer(config) -> Imputer:
     """The imputer named by ``config.method``."""
     if config.method == "bi":
         return BeliefImputer(
-            hidden=config.hidden_size,
+            hidden=config.model_hidden,
             min_std=config.min_std,
             belief_features=config.belief_features,
             share_first_layer=config.share_first_layer,
@@ -29,7 +29,7 @@ def make_imputer(config) -> Imputer:
     if config.method == "bmi":
         return BayesianImputer(num_imputations=config.num_imputations)
     if config.method == "ei":
-        return ExceptionImputer(hidden=config.hidden_size)
+        return ExceptionImputer(hidden=config.model_hidden)
     if config.method in ("dr", "adr"):
         return RecurrentImputer(name=config.method, lstm_size=config.lstm_size)
     raise ValueError(f"unknown method {config.method!r}")
