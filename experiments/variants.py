@@ -68,7 +68,19 @@ def base_overrides(steps: int) -> dict:
     )
 
 
-def worker(name: str, overrides: dict, out: str, lock_path: str) -> None:
+def _wait_for_priority(name: str, priority: list[str], out: str) -> None:
+    """Yields the device to a compiled, unfinished run named earlier in ``priority``.
+
+    Runs listed in ``--priority`` go next as soon as they have compiled (a run that fails
+    writes no ``.compiled`` marker, so nobody waits for it), so the slowest-compiling run
+    is not left to the end of the call, where the time limit would cut it.
+    """
+    ahead = priority[: priority.index(name)] if name in priority else priority
+    while any(os.path.exists(f"{out}/{p}.compiled") and not os.path.exists(f"{out}/{p}.done") for p in ahead):
+        time.sleep(0.5)
+
+
+def worker(name: str, overrides: dict, out: str, lock_path: str, priority: list[str]) -> None:
     import jax
     import numpy as np
 
@@ -85,13 +97,25 @@ def worker(name: str, overrides: dict, out: str, lock_path: str) -> None:
     compiled = train_fn.lower(key).compile()
     compile_s = time.perf_counter() - start
     print(f"[{name}] compiled in {compile_s:.1f} s; waiting for the device", flush=True)
-    with open(lock_path, "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        start = time.perf_counter()
-        _, metrics = compiled(key)
-        metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))
-        train_s = time.perf_counter() - start
-        fcntl.flock(lock, fcntl.LOCK_UN)
+    open(f"{out}/{name}.compiled", "w").close()
+    try:
+        with open(lock_path, "w") as lock:
+            while True:
+                _wait_for_priority(name, priority, out)
+                fcntl.flock(lock, fcntl.LOCK_EX)
+                if name in priority or not any(
+                    os.path.exists(f"{out}/{p}.compiled") and not os.path.exists(f"{out}/{p}.done") for p in priority
+                ):
+                    break
+                fcntl.flock(lock, fcntl.LOCK_UN)  # a priority run compiled meanwhile: let it go first
+                time.sleep(0.2)
+            start = time.perf_counter()
+            _, metrics = compiled(key)
+            metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))
+            train_s = time.perf_counter() - start
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    finally:
+        open(f"{out}/{name}.done", "w").close()
     progress.flush()
     write_curve(f"{out}/{name}_curve.csv", metrics["env_steps"], metrics["eval_return"], metrics["episode_return"])
     steps = config.num_updates * config.steps_per_update
@@ -126,6 +150,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=8_000_000)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--only", default="", help="comma-separated run names of the suite (default: all)")
+    parser.add_argument(
+        "--priority", default="", help="comma-separated runs that take the device first once compiled (e.g. bi)"
+    )
     parser.add_argument("--timeout", type=float, default=560.0, help="seconds before unfinished workers are killed")
     parser.add_argument("--out", required=True)
     parser.add_argument("--worker", help=argparse.SUPPRESS)
@@ -133,7 +160,7 @@ def main() -> None:
     args = parser.parse_args()
     lock_path = os.path.join(args.out, ".device.lock")
     if args.worker:
-        worker(args.worker, json.loads(args.overrides), args.out, lock_path)
+        worker(args.worker, json.loads(args.overrides), args.out, lock_path, [p for p in args.priority.split(",") if p])
         return
 
     from bippo_jax.config import make_config, parse_overrides
@@ -148,12 +175,16 @@ def main() -> None:
     overrides = {n: {**base_overrides(args.steps), **runs[n], **extra} for n in names}
     for n in names:
         make_config(overrides[n])  # a bad key fails here, before any worker compiles
+    for n in names:  # markers of an earlier call into the same folder
+        for suffix in (".compiled", ".done", ".json"):
+            if os.path.exists(os.path.join(args.out, n + suffix)):
+                os.remove(os.path.join(args.out, n + suffix))
     started = time.perf_counter()
     procs = {}
     for n in names:
         log = open(os.path.join(args.out, f"{n}.log"), "w")
         cmd = [sys.executable, "-u", "-m", "experiments.variants", "--suite", args.suite, "--out", args.out]
-        cmd += ["--worker", n, "--overrides", json.dumps(overrides[n])]
+        cmd += ["--worker", n, "--overrides", json.dumps(overrides[n]), "--priority", args.priority]
         procs[n] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log)
     for n, (proc, log) in procs.items():
         left = args.timeout - (time.perf_counter() - started)
