@@ -18,10 +18,15 @@ evaluates: one full episode in each of 128 fresh envs, sampled actions, every 3 
     budget and seed (issue 3); the oracle ``ppo`` sees clean observations.
 ``--set KEY=VALUE`` applies to every run of the suite; ``--only a,b`` picks runs by name.
 
-Writes ``<name>_curve.csv`` (eval reward and training-episode return vs env steps) and
-``<name>.json`` per run, ``summary.json`` (device, jax version, date, configs), and prints a
-table of the evaluation reward at a few step counts, the final and best, steps/s and
-compile time last.
+Writes ``<name>_curve.csv`` (eval reward and training-episode return vs env steps),
+``<name>.json`` and ``<name>.log`` per run, ``summary.json`` (device, jax version, date,
+configs) and ``table.txt``, and prints that table last: the evaluation reward at a few step
+counts, the final and best, steps/s and compile time. The device returns at most 8 files
+from $OUT: give ``--archive $OUT/<name>.tar.gz`` and keep ``--out`` outside $OUT.
+
+Steps/s are of an unshared GPU but not of an idle host: while one run trains, the others
+may still be compiling on the same CPUs, which slows the host side of the training loop
+(kernel launches, progress callbacks). Throughput claims come from ``benchmarks/``.
 """
 
 from __future__ import annotations
@@ -31,8 +36,11 @@ import datetime
 import fcntl
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tarfile
+import tempfile
 import time
 
 BRAX_NETWORKS = dict(
@@ -40,12 +48,15 @@ BRAX_NETWORKS = dict(
 )
 SUITES: dict[str, dict[str, dict]] = {
     "ant_ppo": {
-        "ppo": {},
-        "ppo_tanh": dict(policy="tanh_gaussian"),
-        "ppo_entropy0": dict(entropy_coef=0.0),
-        "ppo_braxnet": dict(BRAX_NETWORKS),
-        "ppo_braxnet_tanh": dict(BRAX_NETWORKS, policy="tanh_gaussian"),
-        "ppo_braxnet_entropy0": dict(BRAX_NETWORKS, entropy_coef=0.0),
+        name: dict(method="ppo", eta=0.0, **settings)
+        for name, settings in {
+            "ppo": {},
+            "ppo_tanh": dict(policy="tanh_gaussian"),
+            "ppo_entropy0": dict(entropy_coef=0.0),
+            "ppo_braxnet": dict(BRAX_NETWORKS),
+            "ppo_braxnet_tanh": dict(BRAX_NETWORKS, policy="tanh_gaussian"),
+            "ppo_braxnet_entropy0": dict(BRAX_NETWORKS, entropy_coef=0.0),
+        }.items()
     },
     "methods": {
         name: dict(method=name, mechanism="mar", eta=0.3) for name in ("bi", "ei", "dr", "adr", "bmi", "fa", "zero")
@@ -56,7 +67,11 @@ REPORT_AT = (2_000_000, 4_000_000, 6_000_000, 8_000_000)
 
 
 def base_overrides(steps: int) -> dict:
-    """The gpu preset at 8,192-step evaluation spacing, evaluated as Brax evaluates."""
+    """The gpu preset, evaluated every 3 updates as Brax evaluates.
+
+    Every suite entry names its ``method`` (and ``eta``) itself: a run that fell back to
+    the Config defaults (``bi`` under MCAR η = 0.1) once passed for the oracle here.
+    """
     return dict(
         preset="gpu",
         env="ant",
@@ -68,7 +83,11 @@ def base_overrides(steps: int) -> dict:
     )
 
 
-def _wait_for_priority(name: str, priority: list[str], out: str) -> None:
+def _priority_pending(runs: list[str], scratch: str) -> bool:
+    return any(os.path.exists(f"{scratch}/{p}.compiled") and not os.path.exists(f"{scratch}/{p}.done") for p in runs)
+
+
+def _wait_for_priority(name: str, priority: list[str], scratch: str) -> None:
     """Yields the device to a compiled, unfinished run named earlier in ``priority``.
 
     Runs listed in ``--priority`` go next as soon as they have compiled (a run that fails
@@ -76,11 +95,11 @@ def _wait_for_priority(name: str, priority: list[str], out: str) -> None:
     is not left to the end of the call, where the time limit would cut it.
     """
     ahead = priority[: priority.index(name)] if name in priority else priority
-    while any(os.path.exists(f"{out}/{p}.compiled") and not os.path.exists(f"{out}/{p}.done") for p in ahead):
+    while _priority_pending(ahead, scratch):
         time.sleep(0.5)
 
 
-def worker(name: str, overrides: dict, out: str, lock_path: str, priority: list[str]) -> None:
+def worker(name: str, overrides: dict, out: str, scratch: str, priority: list[str]) -> None:
     import jax
     import numpy as np
 
@@ -97,15 +116,13 @@ def worker(name: str, overrides: dict, out: str, lock_path: str, priority: list[
     compiled = train_fn.lower(key).compile()
     compile_s = time.perf_counter() - start
     print(f"[{name}] compiled in {compile_s:.1f} s; waiting for the device", flush=True)
-    open(f"{out}/{name}.compiled", "w").close()
+    open(f"{scratch}/{name}.compiled", "w").close()
     try:
-        with open(lock_path, "w") as lock:
+        with open(f"{scratch}/device.lock", "w") as lock:
             while True:
-                _wait_for_priority(name, priority, out)
+                _wait_for_priority(name, priority, scratch)
                 fcntl.flock(lock, fcntl.LOCK_EX)
-                if name in priority or not any(
-                    os.path.exists(f"{out}/{p}.compiled") and not os.path.exists(f"{out}/{p}.done") for p in priority
-                ):
+                if name in priority or not _priority_pending(priority, scratch):
                     break
                 fcntl.flock(lock, fcntl.LOCK_UN)  # a priority run compiled meanwhile: let it go first
                 time.sleep(0.2)
@@ -115,7 +132,7 @@ def worker(name: str, overrides: dict, out: str, lock_path: str, priority: list[
             train_s = time.perf_counter() - start
             fcntl.flock(lock, fcntl.LOCK_UN)
     finally:
-        open(f"{out}/{name}.done", "w").close()
+        open(f"{scratch}/{name}.done", "w").close()
     progress.flush()
     write_curve(f"{out}/{name}_curve.csv", metrics["env_steps"], metrics["eval_return"], metrics["episode_return"])
     steps = config.num_updates * config.steps_per_update
@@ -155,12 +172,16 @@ def main() -> None:
     )
     parser.add_argument("--timeout", type=float, default=560.0, help="seconds before unfinished workers are killed")
     parser.add_argument("--out", required=True)
+    parser.add_argument(
+        "--archive", help="also write the whole output folder as this .tar.gz (the device returns at most 8 files)"
+    )
     parser.add_argument("--worker", help=argparse.SUPPRESS)
+    parser.add_argument("--scratch", help=argparse.SUPPRESS)
     parser.add_argument("--overrides", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    lock_path = os.path.join(args.out, ".device.lock")
     if args.worker:
-        worker(args.worker, json.loads(args.overrides), args.out, lock_path, [p for p in args.priority.split(",") if p])
+        priority = [p for p in args.priority.split(",") if p]
+        worker(args.worker, json.loads(args.overrides), args.out, args.scratch, priority)
         return
 
     from bippo_jax.config import make_config, parse_overrides
@@ -174,17 +195,20 @@ def main() -> None:
     extra = parse_overrides(args.set)
     overrides = {n: {**base_overrides(args.steps), **runs[n], **extra} for n in names}
     for n in names:
+        if "method" not in runs[n]:
+            parser.error(f"suite {args.suite!r} run {n!r} names no method")
         make_config(overrides[n])  # a bad key fails here, before any worker compiles
-    for n in names:  # markers of an earlier call into the same folder
-        for suffix in (".compiled", ".done", ".json"):
-            if os.path.exists(os.path.join(args.out, n + suffix)):
-                os.remove(os.path.join(args.out, n + suffix))
+    for n in names:  # a result of an earlier call into the same folder must not pass for this one's
+        if os.path.exists(os.path.join(args.out, f"{n}.json")):
+            os.remove(os.path.join(args.out, f"{n}.json"))
+    scratch = tempfile.mkdtemp(prefix="variants-")  # the device lock and the compiled/done markers
     started = time.perf_counter()
     procs = {}
     for n in names:
         log = open(os.path.join(args.out, f"{n}.log"), "w")
         cmd = [sys.executable, "-u", "-m", "experiments.variants", "--suite", args.suite, "--out", args.out]
         cmd += ["--worker", n, "--overrides", json.dumps(overrides[n]), "--priority", args.priority]
+        cmd += ["--scratch", scratch]
         procs[n] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log)
     for n, (proc, log) in procs.items():
         left = args.timeout - (time.perf_counter() - started)
@@ -194,6 +218,7 @@ def main() -> None:
             proc.kill()
             print(f"{n}: killed after {args.timeout:.0f} s", flush=True)
         log.close()
+    shutil.rmtree(scratch, ignore_errors=True)
     import jax
 
     summary = {
@@ -215,18 +240,24 @@ def main() -> None:
     with open(os.path.join(args.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
     wall = summary["wall_s"]
-    print(f"\n{summary['device']}, jax {summary['jax']}, suite {args.suite}, {args.steps:,} steps, wall {wall:.0f} s")
+    lines = [f"{summary['device']}, jax {summary['jax']}, suite {args.suite}, {args.steps:,} steps, wall {wall:.0f} s"]
     header = "".join(f"{f'@{s / 1e6:g}M':>9}" for s in REPORT_AT if s <= args.steps)
-    print(f"{'run':<22}{header}{'final':>9}{'best':>9}{'steps/s':>10}{'compile':>9}")
+    lines.append(f"{'run':<22}{header}{'final':>9}{'best':>9}{'steps/s':>10}{'compile':>9}")
     for r in summary["runs"]:
         if "error" in r:
-            print(f"{r['name']:<22} {r['error']}")
+            lines.append(f"{r['name']:<22} {r['error']}")
             continue
         at = "".join(f"{reward_at(r, s):>9.1f}" for s in REPORT_AT if s <= args.steps)
-        print(
+        lines.append(
             f"{r['name']:<22}{at}{r['final_reward']:>9.1f}{r['best_reward']:>9.1f}"
             f"{r['steps_per_s']:>10,.0f}{r['compile_s']:>9.0f}"
         )
+    with open(os.path.join(args.out, "table.txt"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    if args.archive:
+        with tarfile.open(args.archive, "w:gz") as tar:
+            tar.add(args.out, arcname=os.path.basename(os.path.normpath(args.out)))
+    print("\n" + "\n".join(lines))
 
 
 if __name__ == "__main__":
