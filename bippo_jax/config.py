@@ -223,8 +223,11 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     ),
     # The GPU default: Brax's published Ant sample layout (4096 envs, 327,680 env steps
     # per update in 32 minibatches of 10,240 steps, 4 epochs), with the discount, reward
-    # scaling (instead of reward normalization), entropy bonus and unclipped gradients of
-    # Brax's tuned Ant settings. Two departures from the paper's networks, after the
+    # scaling (instead of reward normalization) and unclipped gradients of Brax's tuned Ant
+    # settings, but no entropy bonus: Brax's 1e-2 is tuned for its tanh-squashed policy;
+    # on our clipped Gaussian it rewards wide noise, and on Ant (2026-12-14, H100, BI-PPO,
+    # 7.9M steps, experiments/results/ant_bi_mcar_ppo_settings) dropping it raised the
+    # evaluation reward from 54 to 82 with either network shape. Two departures from the paper's networks, after the
     # 2026-12-13 Ant runs (experiments/results/NOTES.md) learned ~2x slower than Brax:
     # separate first layers (a value loss on 10x-scaled rewards would dominate a shared
     # one) and 16-step sequences, so a minibatch draws from 640 envs' sequences, not 128.
@@ -241,7 +244,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         reward_scaling=10.0,
         normalize_rewards=False,
         max_grad_norm=float("inf"),
-        entropy_coef=1e-2,
+        entropy_coef=0.0,
         eval_every=5,
         num_eval_envs=128,
         log_every=5,

@@ -12,7 +12,7 @@ sequences of ``unroll_length`` steps per update; ours collects ``num_envs × unr
 steps, with ``unroll_length = brax_unroll · brax_batch · brax_minibatches / num_envs``, and
 (for the oracle) cuts them into sequences of Brax's unroll length, so a minibatch holds the
 same number of the same kind of sequences. The other PPO settings are our ``gpu`` preset,
-which has Brax's (γ = 0.97, reward scaling 10, entropy 1e-2, 4 epochs, lr 3e-4).
+which has Brax's γ = 0.97, reward scaling 10, 4 epochs and lr 3e-4 (no entropy bonus since 2026-12-14).
 
 Writes one learning curve CSV per run (reward vs env steps), a JSON summary with device,
 jax version, date and configs, and prints a short table last. Each run's results are
