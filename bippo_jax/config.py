@@ -84,6 +84,10 @@ class Config:
       normalize_rewards: divide rewards by the running std of the discounted return
         (OpenAI Baselines' VecNormalize, which the paper's PPO used).
       normalize_observations: running mean/std over *observed* entries only.
+      recompute_advantages: before every epoch, recompute V over the whole batch (and the
+        bootstrap) with the current parameters and redo GAE, as Brax's PPO does (inside
+        each minibatch) and Andrychowicz et al. 2021 recommend; else GAE once per update
+        on the rollout's values (Baselines, the paper). Costs one forward pass per epoch.
     Sizes (per seed)
       total_steps: env steps per seed (rounded down to whole updates, at least one).
       num_envs: parallel environments. unroll_length: steps per env per update.
@@ -147,6 +151,7 @@ class Config:
     reward_scaling: float = 1.0
     normalize_rewards: bool = True
     normalize_observations: bool = True
+    recompute_advantages: bool = False
 
     total_steps: int = 100_000
     num_envs: int = 32

@@ -296,18 +296,39 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
                 rewards, dones, reward_stats, discounted_return, config.gamma
             )
 
-        advantages, targets = losses.gae(
-            rewards,
-            flat_time(transitions.value),
-            bootstrap,
-            flat_time(transitions.termination),
-            flat_time(transitions.truncation),
-            config.gamma,
-            config.gae_lambda,
-        )
+        def advantages_and_targets(values, bootstrap):  # values [T, B], bootstrap [B]
+            return losses.gae(
+                rewards,
+                values,
+                bootstrap,
+                flat_time(transitions.termination),
+                flat_time(transitions.truncation),
+                config.gamma,
+                config.gae_lambda,
+            )
+
+        advantages, targets = advantages_and_targets(flat_time(transitions.value), bootstrap)
 
         def chunked(x):  # [T, B] -> [C, L, B]
             return x.reshape((num_chunks, config.seq_len) + x.shape[1:])
+
+        def from_sequences(x):  # [C·B, L] -> [T, B], the inverse of _to_sequences(chunked(.))
+            x = x.reshape((num_chunks, -1, config.seq_len))
+            return jnp.swapaxes(x, 1, 2).reshape((config.unroll_length, -1))
+
+        def with_fresh_advantages(params, batch: Batch, noise_var) -> Batch:
+            """Â and V targets from V under the current parameters (``recompute_advantages``).
+
+            The whole batch is re-run forward (for BI: re-filtered) from its stored start
+            states, and the bootstrap value too, then GAE as after the rollout.
+            """
+            _, out = jax.vmap(agent.unroll, in_axes=(None, 0, 0, None))(
+                params, batch.start_state, batch.transitions.inp, noise_var
+            )
+            fresh_bootstrap = bootstrap_value(agent, params, state.norm, state.setting, env_carry, k_bootstrap)
+            values = jax.lax.stop_gradient(from_sequences(out.value))
+            adv, tgt = advantages_and_targets(values, jax.lax.stop_gradient(fresh_bootstrap))
+            return batch._replace(advantages=_to_sequences(chunked(adv)), targets=_to_sequences(chunked(tgt)))
 
         batch = Batch(
             transitions=jax.tree.map(_to_sequences, transitions),
@@ -317,8 +338,15 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         )
         assert batch.advantages.shape == (num_sequences, config.seq_len), batch.advantages.shape
         noise_var = noise_variance(state.norm, state.setting.sigma)
+
+        def run_epoch(carry, key):
+            if not config.recompute_advantages:
+                return epoch(carry, key, batch)
+            params, _, noise_var = carry
+            return epoch(carry, key, with_fresh_advantages(params, batch, noise_var))
+
         (params, opt_state, _), sgd_metrics = jax.lax.scan(
-            lambda c, k: epoch(c, k, batch),
+            run_epoch,
             (state.params, state.opt_state, noise_var),
             jax.random.split(k_epochs, config.update_epochs),
         )
