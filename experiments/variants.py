@@ -12,8 +12,8 @@ device. Total wall time ≈ the slowest compile + the sum of the training times.
 Suites (on top of the ``gpu`` preset, Brax's Ant sample layout, evaluated as Brax
 evaluates: one full episode in each of 128 fresh envs, sampled actions, every 3 updates):
   ``ant_ppo``: the oracle ``ppo`` on clean Ant under the PPO differences left between us
-    and Brax's PPO (issue 2): the policy parameterization, the entropy bonus, Brax's
-    network shapes (policy 4×32, value 5×256, swish).
+    and Brax's PPO (issue 2): the entropy bonus, the policy parameterization, advantages
+    recomputed every epoch, Brax's network shapes (policy 4×32, value 5×256, swish).
   ``methods``: every method on Ant under the paper's MAR corruption η = 0.3, σ = 1, same
     budget and seed (issue 3); the oracle ``ppo`` sees clean observations.
 ``--set KEY=VALUE`` applies to every run of the suite; ``--only a,b`` picks runs by name.
@@ -51,11 +51,11 @@ SUITES: dict[str, dict[str, dict]] = {
         name: dict(method="ppo", eta=0.0, **settings)
         for name, settings in {
             "ppo": {},
+            "ppo_entropy001": dict(entropy_coef=0.01),  # the gpu preset before 2026-12-14
             "ppo_tanh": dict(policy="tanh_gaussian"),
-            "ppo_entropy0": dict(entropy_coef=0.0),
+            "ppo_recompute": dict(recompute_advantages=True),
             "ppo_braxnet": dict(BRAX_NETWORKS),
-            "ppo_braxnet_tanh": dict(BRAX_NETWORKS, policy="tanh_gaussian"),
-            "ppo_braxnet_entropy0": dict(BRAX_NETWORKS, entropy_coef=0.0),
+            "ppo_braxnet_recompute": dict(BRAX_NETWORKS, recompute_advantages=True),
         }.items()
     },
     "methods": {
