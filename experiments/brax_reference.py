@@ -33,6 +33,7 @@ runner lives in ``benchmarks/``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import datetime
 import json
@@ -62,7 +63,8 @@ def write_curve(path: str, steps, rewards, train_rewards=None) -> None:
         writer.writerows(zip(*columns, strict=True))
 
 
-def run_ours(name: str, overrides: dict, out: str) -> dict:
+def run_ours(name: str, overrides: dict, out: str, device_turn=contextlib.nullcontext) -> dict:
+    """Compiles and runs one of our configs; ``device_turn()`` wraps the timed call only."""
     config = make_config(overrides)
     progress = Progress(config.num_updates, config.steps_per_update, config.log_every)
     train_fn = make_train(config, progress_fn=progress)
@@ -70,10 +72,12 @@ def run_ours(name: str, overrides: dict, out: str) -> dict:
     start = time.perf_counter()
     compiled = train_fn.lower(key).compile()
     compile_s = time.perf_counter() - start
-    start = time.perf_counter()
-    _, metrics = compiled(key)
-    metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))
-    train_s = time.perf_counter() - start
+    print(f"[{name}] compiled in {compile_s:.1f} s", flush=True)
+    with device_turn():
+        start = time.perf_counter()
+        _, metrics = compiled(key)
+        metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))
+        train_s = time.perf_counter() - start
     progress.flush()
     steps = config.num_updates * config.steps_per_update
     write_curve(f"{out}/{name}_curve.csv", metrics["env_steps"], metrics["eval_return"], metrics["episode_return"])
@@ -84,6 +88,8 @@ def run_ours(name: str, overrides: dict, out: str) -> dict:
         "compile_s": compile_s,
         "train_s": train_s,
         "steps_per_s": steps / train_s,
+        "eval_steps": metrics["env_steps"].tolist(),
+        "eval_reward": metrics["eval_return"].tolist(),
         "final_reward": float(metrics["eval_return"][-1]),
         "best_reward": float(metrics["eval_return"].max()),
         "final_train_episode_return": float(metrics["episode_return"][-1]),

@@ -32,6 +32,7 @@ may still be compiling on the same CPUs, which slows the host side of the traini
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import fcntl
 import json
@@ -99,23 +100,9 @@ def _wait_for_priority(name: str, priority: list[str], scratch: str) -> None:
         time.sleep(0.5)
 
 
-def worker(name: str, overrides: dict, out: str, scratch: str, priority: list[str]) -> None:
-    import jax
-    import numpy as np
-
-    from bippo_jax.config import make_config
-    from bippo_jax.run_io import Progress, best_episode_return
-    from bippo_jax.train import make_train
-    from experiments.brax_reference import write_curve
-
-    config = make_config(overrides)
-    progress = Progress(config.num_updates, config.steps_per_update, config.log_every)
-    train_fn = make_train(config, progress_fn=progress)
-    key = jax.random.PRNGKey(config.seed)
-    start = time.perf_counter()
-    compiled = train_fn.lower(key).compile()
-    compile_s = time.perf_counter() - start
-    print(f"[{name}] compiled in {compile_s:.1f} s; waiting for the device", flush=True)
+@contextlib.contextmanager
+def device_turn(name: str, priority: list[str], scratch: str):
+    """Holds the device lock for the body; priority runs that have compiled go first."""
     open(f"{scratch}/{name}.compiled", "w").close()
     try:
         with open(f"{scratch}/device.lock", "w") as lock:
@@ -126,31 +113,18 @@ def worker(name: str, overrides: dict, out: str, scratch: str, priority: list[st
                     break
                 fcntl.flock(lock, fcntl.LOCK_UN)  # a priority run compiled meanwhile: let it go first
                 time.sleep(0.2)
-            start = time.perf_counter()
-            _, metrics = compiled(key)
-            metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))
-            train_s = time.perf_counter() - start
-            fcntl.flock(lock, fcntl.LOCK_UN)
+            try:
+                yield
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
     finally:
         open(f"{scratch}/{name}.done", "w").close()
-    progress.flush()
-    write_curve(f"{out}/{name}_curve.csv", metrics["env_steps"], metrics["eval_return"], metrics["episode_return"])
-    steps = config.num_updates * config.steps_per_update
-    result = {
-        "name": name,
-        "config": config.to_dict(),
-        "env_steps": steps,
-        "compile_s": compile_s,
-        "train_s": train_s,
-        "steps_per_s": steps / train_s,
-        "eval_steps": metrics["env_steps"].tolist(),
-        "eval_reward": metrics["eval_return"].tolist(),
-        "final_reward": float(metrics["eval_return"][-1]),
-        "best_reward": float(metrics["eval_return"].max()),
-        "best_train_episode_return": best_episode_return(metrics),
-        "final_imputation_mse": float(metrics["imputation_mse"][-1]),
-        "finite": bool(all(np.all(np.isfinite(v)) for v in metrics.values())),
-    }
+
+
+def worker(name: str, overrides: dict, out: str, scratch: str, priority: list[str]) -> None:
+    from experiments.brax_reference import run_ours
+
+    result = run_ours(name, overrides, out, lambda: device_turn(name, priority, scratch))
     with open(f"{out}/{name}.json", "w") as f:
         json.dump(result, f, indent=2)
 
