@@ -1,9 +1,9 @@
 """Flax networks: the actor-critic and the transition network (paper §"Learning Transition Model").
 
 By default all networks have two hidden layers of ``hidden`` units (tanh) and, as in the
-paper, share their first layer: it reads the (imputed or believed) state, and each head's second layer
-reads that shared feature together with its own extra input — the belief's uncertainty
-features for the policy and value, the action for the transition network. So the
+paper, share their first layer: it reads the (imputed or believed) state, and each head's
+second layer reads that shared feature together with its own extra input — the belief's
+uncertainty features for the policy and value, the action for the transition network. So the
 transition network is f(μ_t, a_t) exactly, and the policy is π(μ_t, Σ_t).
 
 The actor-critic can also be made deeper and wider per head, with another activation

@@ -339,11 +339,10 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         assert batch.advantages.shape == (num_sequences, config.seq_len), batch.advantages.shape
         noise_var = noise_variance(state.norm, state.setting.sigma)
 
-        def run_epoch(carry, key):
+        def run_epoch(carry, key):  # carry = (params, opt_state, noise_var)
             if not config.recompute_advantages:
                 return epoch(carry, key, batch)
-            params, _, noise_var = carry
-            return epoch(carry, key, with_fresh_advantages(params, batch, noise_var))
+            return epoch(carry, key, with_fresh_advantages(carry[0], batch, noise_var))
 
         (params, opt_state, _), sgd_metrics = jax.lax.scan(
             run_epoch,

@@ -88,28 +88,25 @@ def _priority_pending(runs: list[str], scratch: str) -> bool:
     return any(os.path.exists(f"{scratch}/{p}.compiled") and not os.path.exists(f"{scratch}/{p}.done") for p in runs)
 
 
-def _wait_for_priority(name: str, priority: list[str], scratch: str) -> None:
-    """Yields the device to a compiled, unfinished run named earlier in ``priority``.
-
-    Runs listed in ``--priority`` go next as soon as they have compiled (a run that fails
-    writes no ``.compiled`` marker, so nobody waits for it), so the slowest-compiling run
-    is not left to the end of the call, where the time limit would cut it.
-    """
-    ahead = priority[: priority.index(name)] if name in priority else priority
-    while _priority_pending(ahead, scratch):
-        time.sleep(0.5)
-
-
 @contextlib.contextmanager
 def device_turn(name: str, priority: list[str], scratch: str):
-    """Holds the device lock for the body; priority runs that have compiled go first."""
+    """Holds the device lock for the body.
+
+    Runs listed in ``--priority`` go next as soon as they have compiled (a run that fails
+    to compile writes no ``.compiled`` marker, so nobody waits for it), so the
+    slowest-compiling run is not left to the end of the call, where the time limit would
+    cut it. A run waits for the priority runs named before it (all of them, if it is not
+    one), before taking the lock and again once it holds it.
+    """
+    ahead = priority[: priority.index(name)] if name in priority else priority
     open(f"{scratch}/{name}.compiled", "w").close()
     try:
         with open(f"{scratch}/device.lock", "w") as lock:
             while True:
-                _wait_for_priority(name, priority, scratch)
+                while _priority_pending(ahead, scratch):
+                    time.sleep(0.5)
                 fcntl.flock(lock, fcntl.LOCK_EX)
-                if name in priority or not _priority_pending(priority, scratch):
+                if not _priority_pending(ahead, scratch):
                     break
                 fcntl.flock(lock, fcntl.LOCK_UN)  # a priority run compiled meanwhile: let it go first
                 time.sleep(0.2)
