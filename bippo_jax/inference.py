@@ -22,9 +22,10 @@ import jax
 import jax.numpy as jnp
 
 from bippo_jax import checkpoint, normalization, policy
-from bippo_jax.config import make_config
+from bippo_jax.agent import Agent
+from bippo_jax.config import Config, ConfigError, make_config
 from bippo_jax.methods.base import StepInput
-from bippo_jax.rollout import noise_variance
+from bippo_jax.rollout import Corruption, noise_variance
 
 
 class PolicyState(NamedTuple):
@@ -39,6 +40,36 @@ class PolicyState(NamedTuple):
 PolicyFn = Callable[[jax.Array, jax.Array, PolicyState], tuple[jax.Array, PolicyState]]
 
 
+class TrainedRun(NamedTuple):
+    """One seed of a saved run: its config, agent and what it learned."""
+
+    config: Config
+    agent: Agent
+    params: Any
+    norm: normalization.NormStats  # the observation normalizer's statistics
+    setting: Corruption  # the corruption it was trained under (η, σ, MAR coefficients β)
+    checkpoint: checkpoint.CheckpointInfo
+
+
+def load_run(run_dir: str, which: str = "latest", seed_index: int = 0) -> TrainedRun:
+    """Seed ``seed_index`` of the ``which`` checkpoint (``latest``, ``best`` or an update
+    number) of a run folder; checksums are verified (CheckpointError if corrupted;
+    ConfigError for a seed_index the run does not have)."""
+    from bippo_jax.runner import program_config, programs  # the trainer's pieces, not its host loop
+
+    info = checkpoint.find(run_dir, which)
+    config = make_config(checkpoint.read_meta(info.path)["config"])
+    if not 0 <= seed_index < config.num_seeds:
+        raise ConfigError(
+            f"seed_index={seed_index}: the run has {config.num_seeds} seed(s); use 0..{config.num_seeds - 1}"
+        )
+    program = programs(program_config(config))
+    keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
+    trained, _, _ = checkpoint.restore(info.path, jax.eval_shape(program.init, keys))
+    params, norm, setting = jax.tree.map(lambda x: x[seed_index], (trained.params, trained.norm, trained.setting))
+    return TrainedRun(config, program.agent, params, norm, setting, info)
+
+
 def load_policy(
     run_dir: str, which: str = "latest", seed_index: int = 0, key: jax.Array | None = None
 ) -> tuple[PolicyFn, PolicyState]:
@@ -49,16 +80,9 @@ def load_policy(
     ``policy_fn(obs [D], mask [D], state) -> (action [A], state)`` is pure and jittable. The
     checkpoint's checksums are verified (CheckpointError if it is corrupted).
     """
-    from bippo_jax.runner import program_config, programs  # the trainer's pieces, not its host loop
-
-    info = checkpoint.find(run_dir, which)
-    config = make_config(checkpoint.read_meta(info.path)["config"])
-    program = programs(program_config(config))
-    keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
-    trained, _, _ = checkpoint.restore(info.path, jax.eval_shape(program.init, keys))
-    params, norm, sigma = jax.tree.map(lambda x: x[seed_index], (trained.params, trained.norm, trained.setting.sigma))
-    agent = program.agent
-    noise_var = noise_variance(norm, sigma)
+    run = load_run(run_dir, which, seed_index)
+    agent, params, norm = run.agent, run.params, run.norm
+    noise_var = noise_variance(norm, run.setting.sigma)
 
     def policy_fn(obs: jax.Array, mask: jax.Array, state: PolicyState) -> tuple[jax.Array, PolicyState]:
         mask = jnp.asarray(mask, bool)

@@ -57,4 +57,9 @@ def normalize(stats: NormStats, values: jax.Array, mask: jax.Array | None = None
 
 def renormalize(values: jax.Array, old: NormStats, new: NormStats) -> jax.Array:
     """z' = (m_old + s_old z − m_new) / s_new: the same raw value in the new statistics' units."""
-    return (old.mean + std(old) * values - new.mean) / std(new)
+    return normalize(new, denormalize(old, values))
+
+
+def denormalize(stats: NormStats, values: jax.Array) -> jax.Array:
+    """mean + std · z: normalized values back in the task's own units."""
+    return stats.mean + std(stats) * values

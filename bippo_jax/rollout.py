@@ -19,6 +19,7 @@ from flax import struct
 
 from bippo_jax import corruption, normalization, policy
 from bippo_jax.agent import Agent
+from bippo_jax.belief import Belief, masked_log_likelihood
 from bippo_jax.methods.base import StepInput
 
 
@@ -217,6 +218,78 @@ def bootstrap_value(agent: Agent, params, norm, setting: Corruption, carry: EnvC
     return out.value
 
 
+class EpisodeMetrics(NamedTuple):
+    """What ``run_episodes`` measures, per environment over its first episode ([B] each).
+
+    Per-step quantities are averaged over the episode's steps, in normalized units.
+    """
+
+    reward: jax.Array  # undiscounted return
+    length: jax.Array  # agent steps
+    imputation_mse: jax.Array  # mean_t mean_i (ŝ_t,i − s_t,i)²: the state acted on vs the clean state
+    # Beliefs only (BI-PPO; NaN for other methods), against the clean state s_t:
+    belief_nll: jax.Array  # mean_t −log N(s_t | μ_t, Σ_t) / D
+    belief_coverage: jax.Array  # fraction of (t, i) with |s_t,i − μ_t,i| ≤ 2 √Σ_t,ii
+
+
+def belief_calibration(belief: Belief, clean: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(−log N(s | μ, Σ) / D, fraction of components inside μ ± 2√diag Σ) for one belief."""
+    dim = clean.shape[-1]
+    nll = -masked_log_likelihood(clean, jnp.ones((dim,), bool), belief.mean, belief.cov) / dim
+    inside = jnp.abs(clean - belief.mean) <= 2.0 * jnp.sqrt(jnp.maximum(jnp.diagonal(belief.cov), 0.0))
+    return nll, jnp.mean(inside.astype(jnp.float32))
+
+
+def run_episodes(
+    env,
+    agent: Agent,
+    params,
+    norm,
+    setting: Corruption,
+    key,
+    num_envs: int,
+    episode_length: int,
+    deterministic: bool,
+    belief_stats: bool = False,
+) -> EpisodeMetrics:
+    """One full episode in each of ``num_envs`` fresh environments under ``setting``.
+
+    Each environment counts its first episode only (as Brax's evaluator does), so short
+    failed episodes are not over-represented the way they are in the returns of training
+    episodes that happen to finish within an update. ``deterministic`` acts with the policy
+    mean. ``belief_stats`` (static) also scores the agent's belief against s_t, when its
+    state is a ``Belief``; it costs a Cholesky factorization per step and env.
+    """
+    k_reset, k_steps = jax.random.split(key)
+    carry = reset(env, agent, params, k_reset, num_envs, setting)
+    with_beliefs = belief_stats and isinstance(carry.agent_state, Belief)
+    zeros = jnp.zeros((num_envs,))
+
+    def step(state, k):
+        carry, alive, sums = state
+        carry, (transition, _) = env_step(env, agent, params, norm, setting, carry, k, deterministic)
+        nll, coverage = zeros, zeros
+        if with_beliefs:
+            nll, coverage = jax.vmap(belief_calibration)(carry.agent_state, transition.inp.clean_obs)
+        increments = (transition.env_reward, jnp.ones_like(zeros), transition.imputation_sq_error, nll, coverage)
+        sums = tuple(total + alive * x for total, x in zip(sums, increments, strict=True))
+        alive = alive * (1.0 - (transition.termination + transition.truncation > 0))
+        return (carry, alive, sums), None
+
+    init = (carry, jnp.ones((num_envs,)), (zeros,) * 5)
+    (_, _, sums), _ = jax.lax.scan(step, init, jax.random.split(k_steps, episode_length))
+    reward, length, sq_error, nll, coverage = sums
+    per_step = lambda total: total / jnp.maximum(length, 1.0)  # noqa: E731
+    missing = jnp.full((num_envs,), jnp.nan)
+    return EpisodeMetrics(
+        reward=reward,
+        length=length,
+        imputation_mse=per_step(sq_error),
+        belief_nll=per_step(nll) if with_beliefs else missing,
+        belief_coverage=per_step(coverage) if with_beliefs else missing,
+    )
+
+
 def evaluate(
     env,
     agent: Agent,
@@ -228,22 +301,7 @@ def evaluate(
     episode_length: int,
     deterministic: bool,
 ) -> jax.Array:
-    """Mean undiscounted return of one full episode in each of ``num_envs`` fresh environments.
-
-    The same corruption as in training; each environment counts its first episode only (as
-    Brax's evaluator does), so short failed episodes are not over-represented the way they
-    are in the returns of training episodes that happen to finish within an update.
-    """
-    k_reset, k_steps = jax.random.split(key)
-    carry = reset(env, agent, params, k_reset, num_envs, setting)
-
-    def step(state, k):
-        carry, alive, total = state
-        carry, (transition, _) = env_step(env, agent, params, norm, setting, carry, k, deterministic)
-        total = total + alive * transition.env_reward
-        alive = alive * (1.0 - (transition.termination + transition.truncation > 0))
-        return (carry, alive, total), None
-
-    init = (carry, jnp.ones((num_envs,)), jnp.zeros((num_envs,)))
-    (_, _, total), _ = jax.lax.scan(step, init, jax.random.split(k_steps, episode_length))
-    return jnp.mean(total)
+    """Mean undiscounted return of one full episode in each of ``num_envs`` fresh environments
+    (``run_episodes``; the trainer's periodic evaluation)."""
+    episodes = run_episodes(env, agent, params, norm, setting, key, num_envs, episode_length, deterministic)
+    return jnp.mean(episodes.reward)

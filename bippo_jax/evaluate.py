@@ -1,0 +1,409 @@
+"""Evaluating trained policies: the paper's protocol, test-time corruption, execution time.
+
+The paper's protocol (§Experiments): evaluate periodically during training, keep the model
+with the best evaluation reward, then execute it for 10 episodes and report the episode
+reward, the imputed state's precision and the execution time. Here:
+
+* ``execute`` runs deterministic episodes (the policy mean) under any corruption setting —
+  which may differ from the training one (train η = 0.3, test η ∈ {0, …, 0.9}) — and
+  reports per episode the reward, the imputation MSE between the state the agent acted on
+  (belief mean, imputed state, …) and the clean state, and for beliefs their calibration
+  against the clean state (NLL, fraction inside ±2σ). Pure and jittable; vmap it over
+  settings.
+* ``make_protocol(config)`` is the whole protocol as one jitted program,
+  ``Protocol.run(key, eta, sigma)``: training (the very updates of ``make_train``), the best
+  parameters by evaluation return kept inside the program, and their execution. vmap it
+  over seeds and settings: one compile trains and evaluates a whole grid.
+* ``time_execution`` measures seconds per episode for one environment (agent and env, and
+  the agent alone over the episode's inputs: the paper's "model run time").
+* ``record_episode`` keeps one episode step by step (true state, observations, belief).
+* ``evaluate_run(run_dir)`` and ``python -m bippo_jax.evaluate RUN_DIR eta=0,0.3,0.6`` do
+  this for a saved run folder.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bippo_jax import normalization
+from bippo_jax.agent import Agent
+from bippo_jax.belief import Belief
+from bippo_jax.config import Config, ConfigError
+from bippo_jax.rollout import Corruption, EpisodeMetrics, env_step, noise_variance, reset, run_episodes
+from bippo_jax.train import TrainState, make_trainer
+
+
+def execute(
+    env, agent: Agent, params, norm, setting: Corruption, key, num_episodes: int, episode_length: int
+) -> EpisodeMetrics:
+    """``num_episodes`` deterministic episodes (one per fresh env, in parallel) under ``setting``,
+    with the belief's calibration when the agent has one. Returns EpisodeMetrics [num_episodes]."""
+    return run_episodes(
+        env, agent, params, norm, setting, key, num_episodes, episode_length, deterministic=True, belief_stats=True
+    )
+
+
+def with_setting(setting: Corruption, eta=None, sigma=None) -> Corruption:
+    """The same corruption (mechanism, MAR coefficients β) at another η and/or σ."""
+    eta = setting.eta if eta is None else jnp.asarray(eta, jnp.float32)
+    sigma = setting.sigma if sigma is None else jnp.asarray(sigma, jnp.float32)
+    return setting.replace(eta=eta, sigma=sigma)
+
+
+# ---- the paper's protocol: train, keep the best, execute it ---------------------------------
+
+
+class Snapshot(NamedTuple):
+    """The parameters worth keeping, with what they scored."""
+
+    params: Any
+    norm: normalization.NormStats
+    eval_return: jax.Array  # [] the evaluation return that made them the best
+    update: jax.Array  # [] int32, the update after which they were evaluated
+
+
+class ProtocolResult(NamedTuple):
+    state: TrainState  # the final training state
+    metrics: dict[str, jax.Array]  # the trainer's metrics, each [num_updates]
+    best: Snapshot
+    episodes: EpisodeMetrics  # the best parameters executed: [num_episodes] each
+
+
+def _keep_better(best: Snapshot, state: TrainState) -> Snapshot:
+    """The state's parameters if their (fresh) evaluation beats the best so far (ties keep the old)."""
+    candidate = Snapshot(state.params, state.norm, state.eval_return, state.update)
+    better = state.eval_return > best.eval_return
+    return jax.tree.map(lambda new, old: jnp.where(better, new, old), candidate, best)
+
+
+class Protocol(NamedTuple):
+    run: Callable[..., ProtocolResult]  # jitted (key, eta=None, sigma=None) -> ProtocolResult
+    env: Any
+    agent: Agent
+
+
+def make_protocol(
+    config: Config, num_episodes: int = 10, progress_fn: Callable[[dict[str, Any]], None] | None = None
+) -> Protocol:
+    """``Protocol.run(key, eta=None, sigma=None) -> ProtocolResult``, one jitted program.
+
+    Training is ``make_trainer(config)``'s, run in chunks of ``eval_every`` updates (the
+    same random stream as ``make_train(config)(key, eta, sigma)``, so the metrics are
+    identical); each chunk ends with an evaluation, after which the parameters and
+    normalizer are kept if they scored best so far. The best are then executed for
+    ``num_episodes`` episodes under the training setting (key ``fold_in(key, 1)``).
+    """
+    if config.eval_every <= 0:
+        raise ConfigError(
+            f"eval_every={config.eval_every}: the protocol keeps the best parameters by evaluation return; "
+            "give eval_every > 0"
+        )
+    if not isinstance(num_episodes, int) or num_episodes <= 0:
+        raise ConfigError(f"episodes={num_episodes!r}: must be a positive integer")
+    trainer = make_trainer(config, progress_fn)
+    num_chunks, rest = divmod(config.num_updates, config.eval_every)
+
+    def train_chunk(carry, _, num_updates: int):
+        state, best = carry
+        state, metrics = trainer.run(state, num_updates)
+        return (state, _keep_better(best, state)), metrics
+
+    def protocol_fn(key: jax.Array, eta=None, sigma=None) -> ProtocolResult:
+        state = trainer.init(key, eta, sigma)
+        best = Snapshot(state.params, state.norm, jnp.asarray(-jnp.inf, jnp.float32), state.update)
+        carry, metrics = jax.lax.scan(
+            lambda c, x: train_chunk(c, x, config.eval_every), (state, best), None, length=num_chunks
+        )
+        metrics = {k: v.reshape((num_chunks * config.eval_every,)) for k, v in metrics.items()}
+        if rest:
+            carry, tail = train_chunk(carry, None, rest)
+            metrics = {k: jnp.concatenate([metrics[k], tail[k]]) for k in metrics}
+        state, best = carry
+        episodes = execute(
+            trainer.env,
+            trainer.agent,
+            best.params,
+            best.norm,
+            state.setting,
+            jax.random.fold_in(key, 1),
+            num_episodes,
+            config.episode_length,
+        )
+        return ProtocolResult(state, metrics, best, episodes)
+
+    return Protocol(run=jax.jit(protocol_fn), env=trainer.env, agent=trainer.agent)
+
+
+# ---- one episode, step by step; execution time ----------------------------------------------
+
+
+class EpisodeTrace(NamedTuple):
+    """One environment's episode [T, ...] in the task's own units (``alive`` marks its steps)."""
+
+    clean: jax.Array  # s_t [T, D]
+    obs: jax.Array  # x_t [T, D], zeros where missing
+    mask: jax.Array  # w_t [T, D] bool
+    belief_mean: jax.Array  # μ_t [T, D] (NaN for methods without a belief)
+    belief_std: jax.Array  # √diag Σ_t [T, D] (NaN for methods without a belief)
+    reward: jax.Array  # [T]
+    alive: jax.Array  # [T] bool: the step belongs to the first episode
+    inputs: Any  # the agent's StepInput [T, ...], normalized (for timing the agent alone)
+
+
+def record_episode(env, agent: Agent, params, norm, setting: Corruption, key, episode_length: int) -> EpisodeTrace:
+    """Runs one deterministic episode in one environment and keeps every step."""
+    k_reset, k_steps = jax.random.split(key)
+    carry = reset(env, agent, params, k_reset, 1, setting)
+    has_belief = isinstance(carry.agent_state, Belief)
+
+    def step(state, k):
+        carry, alive = state
+        carry, (transition, _) = env_step(env, agent, params, norm, setting, carry, k, deterministic=True)
+        if has_belief:
+            mean = normalization.denormalize(norm, carry.agent_state.mean)
+            var = jnp.diagonal(carry.agent_state.cov, axis1=-2, axis2=-1)
+            std = jnp.sqrt(jnp.maximum(var, 0.0)) * normalization.std(norm)
+        else:
+            mean = std = jnp.full_like(transition.raw_clean, jnp.nan)
+        record = (transition.raw_clean, transition.raw_obs, transition.inp.mask, mean, std)
+        record += (transition.env_reward, alive, transition.inp)
+        alive = alive & ~(transition.termination + transition.truncation > 0)
+        return (carry, alive), jax.tree.map(lambda x: x[0], record)
+
+    _, record = jax.lax.scan(step, (carry, jnp.ones((1,), bool)), jax.random.split(k_steps, episode_length))
+    return EpisodeTrace(*record)
+
+
+def _median_seconds(fn: Callable[[], Any], repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def _episode_reward(env, agent, params, norm, setting, key, episode_length):
+    return run_episodes(env, agent, params, norm, setting, key, 1, episode_length, True).reward
+
+
+def _agent_alone(agent, params, inputs, noise_var):
+    return agent.unroll(params, agent.initial_state(params), inputs, noise_var)[1].loc
+
+
+# Jitted once per (env, agent, length): settings and parameters are arguments, not constants.
+_episode_program = jax.jit(_episode_reward, static_argnums=(0, 1, 6))
+_record_program = jax.jit(record_episode, static_argnums=(0, 1, 6))
+_agent_program = jax.jit(_agent_alone, static_argnums=0)
+
+
+def time_execution(
+    env, agent: Agent, params, norm, setting: Corruption, key, episode_length: int, repeats: int = 3
+) -> dict[str, float]:
+    """Seconds per episode for one environment, after compilation (median of ``repeats``):
+
+    * ``episode_s``: agent and environment, one full-length episode (``episode_length`` steps);
+    * ``model_s``: the agent alone (imputer, policy, value) over that episode's recorded
+      inputs: the paper's model run time, which for BI-PPO is the belief filter's cost.
+    """
+    args = (env, agent, params, norm, setting, key, episode_length)
+    jax.block_until_ready(_episode_program(*args))
+    episode_s = _median_seconds(lambda: _episode_program(*args), repeats)
+    inputs = _record_program(*args).inputs
+    noise_var = noise_variance(norm, setting.sigma)
+    jax.block_until_ready(_agent_program(agent, params, inputs, noise_var))
+    model_s = _median_seconds(lambda: _agent_program(agent, params, inputs, noise_var), repeats)
+    return {"episode_s": episode_s, "model_s": model_s}
+
+
+# ---- a saved run folder ---------------------------------------------------------------------
+
+
+def summarize(episodes: EpisodeMetrics) -> dict[str, float]:
+    """Means (and std of the reward and MSE) over episodes [N] of one setting."""
+    e = jax.tree.map(np.asarray, episodes)
+    return {
+        "reward_mean": float(np.mean(e.reward)),
+        "reward_std": float(np.std(e.reward)),
+        "length_mean": float(np.mean(e.length)),
+        "imputation_mse_mean": float(np.mean(e.imputation_mse)),
+        "imputation_mse_std": float(np.std(e.imputation_mse)),
+        "belief_nll": float(np.mean(e.belief_nll)),
+        "belief_coverage": float(np.mean(e.belief_coverage)),
+    }
+
+
+def evaluate_run(
+    run_dir: str,
+    which: str = "best",
+    etas: Sequence[float] | None = None,
+    sigmas: Sequence[float] | None = None,
+    num_episodes: int = 10,
+    seed: int = 0,
+    seed_index: int = 0,
+    timing: bool = True,
+) -> list[dict[str, Any]]:
+    """Executes a saved run's policy under every (η, σ) of ``etas × sigmas`` (default: its own).
+
+    All settings run in one compiled program with the same key (common random numbers:
+    the same initial states; the masks and noise differ only through η and σ). Returns one
+    row per setting: the ``summarize`` fields, and ``episode_s``/``model_s`` if ``timing``.
+    """
+    from bippo_jax.envs import make_env
+    from bippo_jax.inference import load_run
+
+    run = load_run(run_dir, which, seed_index)
+    config = run.config
+    etas = [config.eta] if etas is None else list(etas)
+    sigmas = [config.sigma] if sigmas is None else list(sigmas)
+    check_setting(etas, sigmas)
+    grid = list(itertools.product(etas, sigmas))
+    env = make_env(config.env, config.resolved_backend, config.episode_length, config.action_repeat)
+    key = jax.random.PRNGKey(seed)
+
+    def one(eta, sigma):
+        setting = with_setting(run.setting, eta, sigma)
+        return execute(env, run.agent, run.params, run.norm, setting, key, num_episodes, config.episode_length)
+
+    grid_eta = jnp.asarray([g[0] for g in grid], jnp.float32)
+    grid_sigma = jnp.asarray([g[1] for g in grid], jnp.float32)
+    episodes = jax.jit(jax.vmap(one))(grid_eta, grid_sigma)
+    rows = []
+    for i, (eta, sigma) in enumerate(grid):
+        row = {"env": config.env, "method": config.method, "mechanism": config.mechanism}
+        row.update(train_eta=config.eta, train_sigma=config.sigma, eta=eta, sigma=sigma, episodes=num_episodes)
+        row["checkpoint_update"] = run.checkpoint.update
+        row.update(summarize(jax.tree.map(lambda x, i=i: x[i], episodes)))
+        if timing:
+            setting = with_setting(run.setting, eta, sigma)
+            row.update(time_execution(env, run.agent, run.params, run.norm, setting, key, config.episode_length))
+        rows.append(row)
+    return rows
+
+
+def check_setting(etas: Sequence[float], sigmas: Sequence[float]) -> None:
+    """ConfigError naming the first η outside [0, 1) or σ < 0."""
+    for eta in etas:
+        if not 0.0 <= eta < 1.0:
+            raise ConfigError(f"eta={eta}: the missing ratio must lie in [0, 1)")
+    for sigma in sigmas:
+        if not sigma >= 0.0:
+            raise ConfigError(f"sigma={sigma}: the noise factor must be >= 0")
+
+
+USAGE = """usage: python -m bippo_jax.evaluate RUN_DIR [key=value ...]
+
+Executes a trained run's policy (the deterministic mean action) for `episodes` episodes
+under each test setting eta x sigma, and prints and writes (RUN_DIR/eval.json, or out=)
+the episode reward (mean and std), the imputation MSE, the belief's calibration
+(BI-PPO: NLL per dimension and the fraction of true components inside +-2 std) and the
+execution time per episode.
+keys:
+  which=best        checkpoint: best (by evaluation return), latest, or an update number
+  eta=0,0.3,0.6     test missing ratios (default: the training one)
+  sigma=0.1,1       test noise factors (default: the training one)
+  episodes=10       episodes per setting
+  seed=0            the evaluation's PRNG seed
+  seed_index=0      which seed of a multi-seed run
+  timing=true       also measure seconds per episode (one env; agent+env and agent alone)
+  out=FILE          where to write the JSON (default RUN_DIR/eval.json)
+"""
+
+_KEYS = ("which", "eta", "sigma", "episodes", "seed", "seed_index", "timing", "out")
+
+
+def _floats(key: str, text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(f"{key}={text!r}: expected comma-separated numbers, e.g. {key}=0,0.3") from None
+
+
+def _count(key: str, text: str, minimum: int) -> int:
+    if not text.isdigit() or int(text) < minimum:
+        raise ConfigError(f"{key}={text!r}: expected an integer >= {minimum}")
+    return int(text)
+
+
+def parse_args(argv: Sequence[str]) -> tuple[str, dict[str, Any]]:
+    """(run_dir, evaluate_run keyword arguments + 'out'); ConfigError on bad input."""
+    from bippo_jax.config import parse_overrides
+
+    if not argv or "=" in argv[0]:
+        raise ConfigError("give the run folder first: python -m bippo_jax.evaluate RUN_DIR [key=value ...]")
+    run_dir, overrides = argv[0], parse_overrides(list(argv[1:]))
+    unknown = sorted(set(overrides) - set(_KEYS))
+    if unknown:
+        raise ConfigError(f"unknown key(s) {', '.join(unknown)}; allowed: {', '.join(_KEYS)}")
+    if not os.path.isdir(run_dir):
+        raise ConfigError(f"run folder {run_dir!r} does not exist")
+    kwargs: dict[str, Any] = {"which": overrides.get("which", "best"), "out": overrides.get("out")}
+    if "eta" in overrides:
+        kwargs["etas"] = _floats("eta", overrides["eta"])
+    if "sigma" in overrides:
+        kwargs["sigmas"] = _floats("sigma", overrides["sigma"])
+    check_setting(kwargs.get("etas", []), kwargs.get("sigmas", []))
+    kwargs["num_episodes"] = _count("episodes", overrides.get("episodes", "10"), 1)
+    kwargs["seed"] = _count("seed", overrides.get("seed", "0"), 0)
+    kwargs["seed_index"] = _count("seed_index", overrides.get("seed_index", "0"), 0)
+    timing = overrides.get("timing", "true").lower()
+    if timing not in ("true", "false", "1", "0"):
+        raise ConfigError(f"timing={timing!r}: expected true or false")
+    kwargs["timing"] = timing in ("true", "1")
+    return run_dir, kwargs
+
+
+def format_table(rows: Sequence[dict[str, Any]]) -> str:
+    header = "| eta | sigma | reward | imputation MSE | belief NLL | inside ±2σ | episode s | model s |"
+    lines = [header, "|" + "---|" * 8]
+    for r in rows:
+        timing = [f"{r[k]:.3f}" if k in r else "" for k in ("episode_s", "model_s")]
+        lines.append(
+            f"| {r['eta']:g} | {r['sigma']:g} | {r['reward_mean']:.1f} ± {r['reward_std']:.1f} "
+            f"| {r['imputation_mse_mean']:.4f} | {r['belief_nll']:.3f} | {r['belief_coverage']:.3f} | "
+            + " | ".join(timing)
+            + " |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(a in ("help", "-h", "--help") for a in argv):
+        print(USAGE)
+        return 0
+    from bippo_jax import checkpoint, run_io
+
+    try:
+        run_dir, kwargs = parse_args(argv)
+        out = kwargs.pop("out") or os.path.join(run_dir, "eval.json")
+        checkpoint.find(run_dir, kwargs["which"])  # a missing checkpoint fails here, before compiling
+        rows = evaluate_run(run_dir, **kwargs)
+        run_io.write_atomic(
+            out,
+            json.dumps(
+                {"run_dir": run_dir, "device": jax.devices()[0].device_kind, "jax": jax.__version__, "rows": rows},
+                indent=2,
+            ),
+        )
+    except (ConfigError, checkpoint.CheckpointError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(format_table(rows))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
