@@ -23,6 +23,8 @@ reward, the imputed state's precision and the execution time. Here:
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import itertools
 import json
 import os
@@ -40,7 +42,15 @@ from bippo_jax import normalization
 from bippo_jax.agent import Agent
 from bippo_jax.belief import Belief
 from bippo_jax.config import Config, ConfigError
-from bippo_jax.rollout import Corruption, EpisodeMetrics, env_step, noise_variance, reset, run_episodes
+from bippo_jax.rollout import (
+    Corruption,
+    EpisodeMetrics,
+    env_step,
+    evaluate,
+    noise_variance,
+    reset,
+    run_episodes,
+)
 from bippo_jax.train import TrainState, make_trainer
 
 
@@ -75,15 +85,16 @@ class Snapshot(NamedTuple):
 
 class ProtocolResult(NamedTuple):
     state: TrainState  # the final training state
-    metrics: dict[str, jax.Array]  # the trainer's metrics, each [num_updates]
+    metrics: dict[str, jax.Array]  # the trainer's metrics, each [num_updates] (no eval_return)
+    eval_returns: jax.Array  # [E] the evaluation after each chunk of eval_every updates
+    eval_updates: jax.Array  # [E] int32, the update each evaluation followed
     best: Snapshot
     episodes: EpisodeMetrics  # the best parameters executed: [num_episodes] each
 
 
-def _keep_better(best: Snapshot, state: TrainState) -> Snapshot:
-    """The state's parameters if their (fresh) evaluation beats the best so far (ties keep the old)."""
-    candidate = Snapshot(state.params, state.norm, state.eval_return, state.update)
-    better = state.eval_return > best.eval_return
+def _keep_better(best: Snapshot, candidate: Snapshot) -> Snapshot:
+    """The candidate if its evaluation beats the best so far (ties keep the earlier)."""
+    better = candidate.eval_return > best.eval_return
     return jax.tree.map(lambda new, old: jnp.where(better, new, old), candidate, best)
 
 
@@ -98,11 +109,16 @@ def make_protocol(
 ) -> Protocol:
     """``Protocol.run(key, eta=None, sigma=None) -> ProtocolResult``, one jitted program.
 
-    Training is ``make_trainer(config)``'s, run in chunks of ``eval_every`` updates (the
-    same random stream as ``make_train(config)(key, eta, sigma)``, so the metrics are
-    identical); each chunk ends with an evaluation, after which the parameters and
-    normalizer are kept if they scored best so far. The best are then executed for
-    ``num_episodes`` episodes under the training setting (key ``fold_in(key, 1)``).
+    Training is ``make_trainer(config)``'s with its own evaluation off, run in chunks of
+    ``eval_every`` updates (the same updates and random stream as ``make_train(config)(key,
+    eta, sigma)``: evaluations draw from their own keys). After every chunk the parameters
+    are evaluated as the trainer would (``num_eval_envs`` episodes, ``deterministic_eval``)
+    and kept, with their normalizer, if they scored best so far; the best are then executed
+    for ``num_episodes`` deterministic episodes under the training setting.
+
+    The evaluation is unconditional rather than a ``lax.cond`` inside the update: under
+    ``vmap`` (seeds, settings) a cond on the batched update counter becomes a select that
+    would run the evaluation after every update.
     """
     if config.eval_every <= 0:
         raise ConfigError(
@@ -111,38 +127,47 @@ def make_protocol(
         )
     if not isinstance(num_episodes, int) or num_episodes <= 0:
         raise ConfigError(f"episodes={num_episodes!r}: must be a positive integer")
-    trainer = make_trainer(config, progress_fn)
+    trainer = make_trainer(dataclasses.replace(config, eval_every=0), progress_fn)
+    env, agent = trainer.env, trainer.agent
     num_chunks, rest = divmod(config.num_updates, config.eval_every)
 
-    def train_chunk(carry, _, num_updates: int):
+    def train_chunk(carry, key, num_updates: int):
         state, best = carry
         state, metrics = trainer.run(state, num_updates)
-        return (state, _keep_better(best, state)), metrics
+        score = evaluate(
+            env,
+            agent,
+            state.params,
+            state.norm,
+            state.setting,
+            key,
+            config.num_eval_envs,
+            config.episode_length,
+            config.deterministic_eval,
+        )
+        best = _keep_better(best, Snapshot(state.params, state.norm, score, state.update))
+        return (state, best), (metrics, score, state.update)
 
     def protocol_fn(key: jax.Array, eta=None, sigma=None) -> ProtocolResult:
         state = trainer.init(key, eta, sigma)
         best = Snapshot(state.params, state.norm, jnp.asarray(-jnp.inf, jnp.float32), state.update)
-        carry, metrics = jax.lax.scan(
-            lambda c, x: train_chunk(c, x, config.eval_every), (state, best), None, length=num_chunks
+        eval_keys = jax.random.split(jax.random.fold_in(key, 2), num_chunks + 1)
+        carry, (metrics, scores, updates) = jax.lax.scan(
+            lambda c, k: train_chunk(c, k, config.eval_every), (state, best), eval_keys[:num_chunks]
         )
         metrics = {k: v.reshape((num_chunks * config.eval_every,)) for k, v in metrics.items()}
         if rest:
-            carry, tail = train_chunk(carry, None, rest)
+            carry, (tail, score, update) = train_chunk(carry, eval_keys[-1], rest)
             metrics = {k: jnp.concatenate([metrics[k], tail[k]]) for k in metrics}
+            scores, updates = jnp.append(scores, score), jnp.append(updates, update)
         state, best = carry
+        k_execute = jax.random.fold_in(key, 1)
         episodes = execute(
-            trainer.env,
-            trainer.agent,
-            best.params,
-            best.norm,
-            state.setting,
-            jax.random.fold_in(key, 1),
-            num_episodes,
-            config.episode_length,
+            env, agent, best.params, best.norm, state.setting, k_execute, num_episodes, config.episode_length
         )
-        return ProtocolResult(state, metrics, best, episodes)
+        return ProtocolResult(state, metrics, scores, updates, best, episodes)
 
-    return Protocol(run=jax.jit(protocol_fn), env=trainer.env, agent=trainer.agent)
+    return Protocol(run=jax.jit(protocol_fn), env=env, agent=agent)
 
 
 # ---- one episode, step by step; execution time ----------------------------------------------
@@ -209,21 +234,34 @@ _agent_program = jax.jit(_agent_alone, static_argnums=0)
 
 
 def time_execution(
-    env, agent: Agent, params, norm, setting: Corruption, key, episode_length: int, repeats: int = 3
+    env,
+    agent: Agent,
+    params,
+    norm,
+    setting: Corruption,
+    key,
+    episode_length: int,
+    repeats: int = 3,
+    turn: Callable[[], Any] = contextlib.nullcontext,
 ) -> dict[str, float]:
     """Seconds per episode for one environment, after compilation (median of ``repeats``):
 
     * ``episode_s``: agent and environment, one full-length episode (``episode_length`` steps);
     * ``model_s``: the agent alone (imputer, policy, value) over that episode's recorded
       inputs: the paper's model run time, which for BI-PPO is the belief filter's cost.
+
+    ``turn()`` wraps the timed calls only (e.g. a lock on a device shared between processes).
     """
     args = (env, agent, params, norm, setting, key, episode_length)
-    jax.block_until_ready(_episode_program(*args))
-    episode_s = _median_seconds(lambda: _episode_program(*args), repeats)
     inputs = _record_program(*args).inputs
     noise_var = noise_variance(norm, setting.sigma)
-    jax.block_until_ready(_agent_program(agent, params, inputs, noise_var))
-    model_s = _median_seconds(lambda: _agent_program(agent, params, inputs, noise_var), repeats)
+    episode = _episode_program.lower(*args).compile()
+    model = _agent_program.lower(agent, params, inputs, noise_var).compile()
+    with turn():
+        jax.block_until_ready(episode(*args[2:6]))
+        episode_s = _median_seconds(lambda: episode(*args[2:6]), repeats)
+        jax.block_until_ready(model(params, inputs, noise_var))
+        model_s = _median_seconds(lambda: model(params, inputs, noise_var), repeats)
     return {"episode_s": episode_s, "model_s": model_s}
 
 

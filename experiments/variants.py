@@ -3,11 +3,8 @@
     python -m experiments.variants --suite ant_ppo --steps 8000000 --out $OUT/ant_ppo
     python -m experiments.variants --suite methods --steps 6000000 --set policy=tanh_gaussian --out $OUT/methods
 
-Each run is a worker process. Compilation is CPU work (tracing the MJX step in Python,
-then XLA), ~100 s per Ant program on a fresh GPU machine, so the workers compile
-concurrently; then each takes an exclusive file lock for its compiled call, so the GPU
-runs one training program at a time and every steps/s figure is that of an unshared
-device. Total wall time ≈ the slowest compile + the sum of the training times.
+Each run is a worker process (``experiments.workers``): they compile concurrently, then
+take the GPU one at a time, so every steps/s figure is that of an unshared device.
 
 Suites (on top of the ``gpu`` preset, Brax's Ant sample layout, evaluated as Brax
 evaluates: one full episode in each of 128 fresh envs, sampled actions, every 3 updates):
@@ -32,17 +29,14 @@ may still be compiling on the same CPUs, which slows the host side of the traini
 from __future__ import annotations
 
 import argparse
-import contextlib
 import datetime
-import fcntl
 import json
 import os
 import shutil
-import subprocess
-import sys
-import tarfile
 import tempfile
 import time
+
+from experiments import workers
 
 BRAX_NETWORKS = dict(
     activation="swish", hidden_size=32, policy_layers=4, value_hidden_size=256, value_layers=5, model_hidden_size=64
@@ -84,44 +78,10 @@ def base_overrides(steps: int) -> dict:
     )
 
 
-def _priority_pending(runs: list[str], scratch: str) -> bool:
-    return any(os.path.exists(f"{scratch}/{p}.compiled") and not os.path.exists(f"{scratch}/{p}.done") for p in runs)
-
-
-@contextlib.contextmanager
-def device_turn(name: str, priority: list[str], scratch: str):
-    """Holds the device lock for the body.
-
-    Runs listed in ``--priority`` go next as soon as they have compiled (a run that fails
-    to compile writes no ``.compiled`` marker, so nobody waits for it), so the
-    slowest-compiling run is not left to the end of the call, where the time limit would
-    cut it. A run waits for the priority runs named before it (all of them, if it is not
-    one), before taking the lock and again once it holds it.
-    """
-    ahead = priority[: priority.index(name)] if name in priority else priority
-    open(f"{scratch}/{name}.compiled", "w").close()
-    try:
-        with open(f"{scratch}/device.lock", "w") as lock:
-            while True:
-                while _priority_pending(ahead, scratch):
-                    time.sleep(0.5)
-                fcntl.flock(lock, fcntl.LOCK_EX)
-                if not _priority_pending(ahead, scratch):
-                    break
-                fcntl.flock(lock, fcntl.LOCK_UN)  # a priority run compiled meanwhile: let it go first
-                time.sleep(0.2)
-            try:
-                yield
-            finally:
-                fcntl.flock(lock, fcntl.LOCK_UN)
-    finally:
-        open(f"{scratch}/{name}.done", "w").close()
-
-
 def worker(name: str, overrides: dict, out: str, scratch: str, priority: list[str]) -> None:
     from experiments.brax_reference import run_ours
 
-    result = run_ours(name, overrides, out, lambda: device_turn(name, priority, scratch))
+    result = run_ours(name, overrides, out, lambda: workers.device_turn(name, priority, scratch))
     with open(f"{out}/{name}.json", "w") as f:
         json.dump(result, f, indent=2)
 
@@ -174,21 +134,12 @@ def main() -> None:
             os.remove(os.path.join(args.out, f"{n}.json"))
     scratch = tempfile.mkdtemp(prefix="variants-")  # the device lock and the compiled/done markers
     started = time.perf_counter()
-    procs = {}
-    for n in names:
-        log = open(os.path.join(args.out, f"{n}.log"), "w")
-        cmd = [sys.executable, "-u", "-m", "experiments.variants", "--suite", args.suite, "--out", args.out]
-        cmd += ["--worker", n, "--overrides", json.dumps(overrides[n]), "--priority", args.priority]
-        cmd += ["--scratch", scratch]
-        procs[n] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log)
-    for n, (proc, log) in procs.items():
-        left = args.timeout - (time.perf_counter() - started)
-        try:
-            proc.wait(timeout=max(left, 1.0))
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            print(f"{n}: killed after {args.timeout:.0f} s", flush=True)
-        log.close()
+    commands = {
+        n: ["experiments.variants", "--suite", args.suite, "--out", args.out, "--worker", n]
+        + ["--overrides", json.dumps(overrides[n]), "--priority", args.priority, "--scratch", scratch]
+        for n in names
+    }
+    workers.run_workers(commands, args.out, args.timeout)
     shutil.rmtree(scratch, ignore_errors=True)
     import jax
 
@@ -226,8 +177,7 @@ def main() -> None:
     with open(os.path.join(args.out, "table.txt"), "w") as f:
         f.write("\n".join(lines) + "\n")
     if args.archive:
-        with tarfile.open(args.archive, "w:gz") as tar:
-            tar.add(args.out, arcname=os.path.basename(os.path.normpath(args.out)))
+        workers.archive(args.out, args.archive)
     print("\n" + "\n".join(lines))
 
 

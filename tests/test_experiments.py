@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from bippo_jax.config import make_config
-from experiments import variants
+from experiments import variants, workers
 
 
 def test_every_suite_run_names_its_method_and_makes_a_valid_config():
@@ -24,14 +24,14 @@ def test_every_suite_run_names_its_method_and_makes_a_valid_config():
 
 def test_priority_runs_take_the_device_once_compiled(tmp_path):
     scratch = str(tmp_path)
-    assert not variants._priority_pending(["bi"], scratch)  # not compiled yet: nobody waits
+    assert not workers._priority_pending(["bi"], scratch)  # not compiled yet: nobody waits
     (tmp_path / "bi.compiled").touch()
-    assert variants._priority_pending(["bi"], scratch)
-    with variants.device_turn("bi", ["bi"], scratch):  # a priority run goes at once
+    assert workers._priority_pending(["bi"], scratch)
+    with workers.device_turn("bi", ["bi"], scratch):  # a priority run goes at once
         assert (tmp_path / "bi.compiled").exists()
     assert (tmp_path / "bi.done").exists()
-    assert not variants._priority_pending(["bi"], scratch)
-    with variants.device_turn("fa", ["bi"], scratch):  # bi is done: fa goes too
+    assert not workers._priority_pending(["bi"], scratch)
+    with workers.device_turn("fa", ["bi"], scratch):  # bi is done: fa goes too
         pass
 
 

@@ -1,0 +1,336 @@
+"""The sweep's tables and figures, from the per-program JSON files that ``experiments.sweep`` writes.
+
+    python -m experiments.sweep --report --out DIR        # (re)draw everything in DIR
+
+Writes into DIR:
+  runs.csv        one row per run (task, method, η, σ, seed, best evaluation reward and its
+                  step, the best parameters' 10-episode reward mean ± std, imputation MSE,
+                  belief NLL and ±2σ coverage, steps/s)
+  curves.csv      every evaluation during training (task, method, η, σ, seed, env_steps, reward)
+  execution.csv   seconds per episode, one env: agent + env, and the agent alone
+  fig2_<task>.png   episode reward per setting and method (the paper's Fig. 2)
+  figB1_<task>.png  imputation MSE per setting and method (the paper's Fig. B1)
+  episode_<task>.png  one BI-PPO episode: true state, observations (missing steps marked),
+                  belief mean ± 2σ, for the three dimensions that vary most
+  table1.md       clean observations: maximum reward within the run's steps and steps to the
+                  paper's threshold, for bi, ei, ppo, next to the paper's Table 1
+  report.md       setup, the tables above and the paper's orderings checked task by task
+  table.txt       the short table printed at the end of a sweep
+
+Bars and their error bars pool every seed's executed episodes: mean and ±1 std over
+seeds × episodes (the paper: ±1 std of 10 episodes of one model per setting).
+"""
+
+from __future__ import annotations
+
+import csv
+import glob
+import json
+import math
+import os
+from collections import defaultdict
+
+import numpy as np
+
+FIGURE_METHODS = ("fa", "bmi", "ei", "dr", "adr", "bi")
+TABLE_METHODS = ("bi", "ei", "ppo")
+# The paper's orderings under corruption (§Experiments, "Episode Rewards"), as pairs (a, b)
+# meaning "a above b": BI-PPO above every other method; DR/ADR above EI; BMI above FA.
+PAPER_ORDER = (
+    ("bi", "ei"),
+    ("bi", "dr"),
+    ("bi", "adr"),
+    ("bi", "bmi"),
+    ("bi", "fa"),
+    ("dr", "ei"),
+    ("adr", "ei"),
+    ("bmi", "fa"),
+)
+PAPER_TABLE1 = os.path.join(os.path.dirname(__file__), "paper_table1.csv")
+
+
+def load(out: str) -> tuple[dict, list[dict]]:
+    """(summary.json or {}, every program's result) from a sweep folder."""
+    summary = {}
+    if os.path.exists(os.path.join(out, "summary.json")):
+        with open(os.path.join(out, "summary.json")) as f:
+            summary = json.load(f)
+    programs = []
+    for path in sorted(glob.glob(os.path.join(out, "*.json"))):
+        if os.path.basename(path) == "summary.json":
+            continue
+        with open(path) as f:
+            data = json.load(f)
+        if "rows" in data:
+            programs.append(data)
+    return summary, programs
+
+
+def write_csv(path: str, rows: list[dict]) -> None:
+    if not rows:
+        return
+    fields = list(rows[0])
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def pooled(rows: list[dict], mean_key: str, std_key: str | None) -> tuple[float, float]:
+    """Mean and std over all episodes of several runs, from each run's mean and std
+    (equal episode counts): var = mean(std² + mean²) − mean², the law of total variance."""
+    means = np.array([r[mean_key] for r in rows], float)
+    stds = np.array([r[std_key] for r in rows], float) if std_key else np.zeros_like(means)
+    grand = float(means.mean())
+    var = float(np.mean(stds**2 + means**2) - grand**2)
+    return grand, math.sqrt(max(var, 0.0))
+
+
+def by_setting(rows: list[dict]) -> dict[tuple, list[dict]]:
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for r in rows:
+        groups[(r["task"], r["method"], r["eta"], r["sigma"])].append(r)
+    return groups
+
+
+def corrupted_settings(rows: list[dict], task: str) -> list[tuple[float, float]]:
+    """The (η, σ) of a task's grid, in the paper's order (σ within η); the clean one excluded."""
+    settings = {(r["eta"], r["sigma"]) for r in rows if r["task"] == task and r["method"] != "ppo"}
+    return sorted(s for s in settings if s != (0.0, 0.0))
+
+
+def bar_figure(rows: list[dict], task: str, mean_key: str, std_key: str | None, ylabel: str, path: str) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    settings = corrupted_settings(rows, task)
+    groups = by_setting(rows)
+    methods = [m for m in FIGURE_METHODS if any((task, m, *s) in groups for s in settings)]
+    if not settings or not methods:
+        return False
+    width = 0.8 / len(methods)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.3 * len(settings)), 3.6))
+    for j, method in enumerate(methods):
+        xs, heights, errors = [], [], []
+        for i, s in enumerate(settings):
+            if (task, method, *s) in groups:
+                mean, std = pooled(groups[(task, method, *s)], mean_key, std_key)
+                xs.append(i + (j - (len(methods) - 1) / 2) * width)
+                heights.append(mean)
+                errors.append(std)
+        ax.bar(xs, heights, width, yerr=errors, capsize=2, label=method.upper() + "-PPO")
+    ax.set_xticks(range(len(settings)))
+    ax.set_xticklabels([f"η={e:g}\nσ={s:g}" for e, s in settings])
+    ax.set_ylabel(ylabel)
+    ax.set_title(task)
+    ax.legend(fontsize=7, ncol=len(methods), loc="upper center", bbox_to_anchor=(0.5, -0.18))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def episode_figure(npz_path: str, task: str, setting: dict, path: str, steps: int = 200) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with np.load(npz_path) as data:
+        trace = {k: data[k] for k in data.files}
+    if np.all(np.isnan(trace["belief_mean"])):
+        return False
+    length = int(trace["alive"].sum())
+    t = np.arange(min(steps, length))
+    clean, obs, mask = trace["clean"][t], trace["obs"][t], trace["mask"][t]
+    mean, std = trace["belief_mean"][t], trace["belief_std"][t]
+    dims = np.argsort(-clean.std(0))[:3]
+    fig, axes = plt.subplots(len(dims), 1, figsize=(8, 2.0 * len(dims)), sharex=True)
+    for ax, d in zip(np.atleast_1d(axes), dims, strict=True):
+        ax.fill_between(t, mean[:, d] - 2 * std[:, d], mean[:, d] + 2 * std[:, d], alpha=0.3, label="belief ±2σ")
+        ax.plot(t, clean[:, d], "k-", lw=1, label="true state")
+        ax.plot(t, mean[:, d], "C0-", lw=1, label="belief mean")
+        seen = mask[:, d]
+        ax.plot(t[seen], obs[seen, d], "C1.", ms=3, label="observed")
+        lo = min(clean[:, d].min(), (mean[:, d] - 2 * std[:, d]).min())
+        ax.plot(t[~seen], np.full((~seen).sum(), lo), "r|", ms=6, label="missing")
+        ax.set_ylabel(f"s[{d}]")
+    np.atleast_1d(axes)[0].legend(fontsize=7, ncol=5, loc="upper right")
+    np.atleast_1d(axes)[0].set_title(
+        f"BI-PPO on {task}, η={setting['eta']:g}, σ={setting['sigma']:g} (seed {setting['seed']}, best parameters)"
+    )
+    np.atleast_1d(axes)[-1].set_xlabel("step")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def read_paper_table() -> dict[str, dict]:
+    with open(PAPER_TABLE1) as f:
+        return {row["task"]: row for row in csv.DictReader(f)}
+
+
+def table1(rows: list[dict], curves: list[dict]) -> list[dict]:
+    """Clean observations, per (task, method): the maximum of the seed-mean evaluation curve
+    and the first env step at which it reaches the paper's threshold (inf if never)."""
+    paper = read_paper_table()
+    out = []
+    for task in sorted({r["task"] for r in rows}):
+        for method in TABLE_METHODS:
+            points = [c for c in curves if (c["task"], c["method"], c["eta"], c["sigma"]) == (task, method, 0.0, 0.0)]
+            if not points:
+                continue
+            per_step: dict[int, list[float]] = defaultdict(list)
+            for c in points:
+                per_step[c["env_steps"]].append(c["eval_reward"])
+            steps = sorted(per_step)
+            curve = [float(np.mean(per_step[s])) for s in steps]
+            threshold = float(paper[task]["threshold"]) if task in paper else math.nan
+            reached = [s for s, r in zip(steps, curve, strict=True) if r >= threshold]
+            seeds = len(per_step[steps[0]])
+            entry = dict(task=task, method=method, seeds=seeds, max_reward=max(curve), threshold=threshold)
+            entry["steps_to_threshold"] = reached[0] if reached else math.inf
+            key = {"bi": "bi_ppo", "ei": "ei_ppo", "ppo": "ppo"}[method]
+            if task in paper:
+                entry["paper_max_reward"] = float(paper[task][f"{key}_max_reward"])
+                entry["paper_ksteps_to_threshold"] = float(paper[task][f"{key}_ksteps_to_threshold"])
+            out.append(entry)
+    return out
+
+
+def orderings(rows: list[dict]) -> list[dict]:
+    """Per task, each of the paper's pairwise claims: does it hold in our mean executed reward
+    over the corrupted settings (η > 0)?"""
+    out = []
+    for task in sorted({r["task"] for r in rows}):
+        score = {}
+        for method in FIGURE_METHODS:
+            chosen = [r for r in rows if r["task"] == task and r["method"] == method and r["eta"] > 0]
+            if chosen:
+                score[method] = float(np.mean([r["reward_mean"] for r in chosen]))
+        for a, b in PAPER_ORDER:
+            if a in score and b in score:
+                out.append(
+                    dict(
+                        task=task,
+                        claim=f"{a} > {b}",
+                        ours=f"{score[a]:.1f} vs {score[b]:.1f}",
+                        holds=score[a] > score[b],
+                    )
+                )
+    return out
+
+
+def _fmt_steps(x: float) -> str:
+    return "∞" if math.isinf(x) else f"{x / 1e3:,.0f}k"
+
+
+def write_all(out: str) -> None:
+    summary, programs = load(out)
+    rows = [r for p in programs for r in p["rows"]]
+    curves = [c for p in programs for c in p["curves"]]
+    execution = [p["execution"] | {"device": summary.get("device", "")} for p in programs]
+    write_csv(os.path.join(out, "runs.csv"), rows)
+    write_csv(os.path.join(out, "curves.csv"), curves)
+    write_csv(os.path.join(out, "execution.csv"), execution)
+    figures = []
+    for task in sorted({r["task"] for r in rows}):
+        if bar_figure(rows, task, "reward_mean", "reward_std", "episode reward", os.path.join(out, f"fig2_{task}.png")):
+            figures.append(f"fig2_{task}.png")
+        mse = os.path.join(out, f"figB1_{task}.png")
+        if bar_figure(rows, task, "imputation_mse_mean", "imputation_mse_std", "imputation MSE (normalized)", mse):
+            figures.append(f"figB1_{task}.png")
+        bi = next((p for p in programs if p["task"] == task and p["method"] == "bi"), None)
+        npz = os.path.join(out, f"{task}_bi_episode.npz")
+        if (
+            bi
+            and os.path.exists(npz)
+            and episode_figure(npz, task, bi["trace_setting"], os.path.join(out, f"episode_{task}.png"))
+        ):
+            figures.append(f"episode_{task}.png")
+    table = table1(rows, curves)
+    order = orderings(rows)
+    lines = _report_lines(summary, programs, rows, table, order, execution, figures)
+    with open(os.path.join(out, "report.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    with open(os.path.join(out, "table1.md"), "w") as f:
+        f.write("\n".join(_table1_lines(table)) + "\n")
+    with open(os.path.join(out, "table.txt"), "w") as f:
+        f.write("\n".join(_short_table(summary, programs, rows)) + "\n")
+
+
+def _table1_lines(table: list[dict]) -> list[str]:
+    lines = [
+        "| task | method | seeds | max reward | paper | steps to threshold | paper | threshold |",
+        "|" + "---|" * 8,
+    ]
+    for t in table:
+        paper_steps = t.get("paper_ksteps_to_threshold", math.nan) * 1e3
+        lines.append(
+            f"| {t['task']} | {t['method']} | {t['seeds']} | {t['max_reward']:.1f} "
+            f"| {t.get('paper_max_reward', math.nan):g} "
+            f"| {_fmt_steps(t['steps_to_threshold'])} | {_fmt_steps(paper_steps)} | {t['threshold']:g} |"
+        )
+    return lines
+
+
+def _short_table(summary: dict, programs: list[dict], rows: list[dict]) -> list[str]:
+    head = f"{summary.get('device', '?')}, jax {summary.get('jax', '?')}, wall {summary.get('wall_s', math.nan):.0f} s"
+    lines = [
+        head,
+        f"{'program':<34}{'runs':>5}{'compile s':>10}{'run s':>8}{'steps/s':>11}{'reward (η>0)':>14}{'mse':>8}",
+    ]
+    for p in programs:
+        mine = [r for r in rows if r["task"] == p["task"] and r["method"] == p["method"]]
+        corrupted = [r for r in mine if r["eta"] > 0] or mine
+        reward = np.mean([r["reward_mean"] for r in corrupted])
+        mse = np.mean([r["imputation_mse_mean"] for r in corrupted])
+        lines.append(
+            f"{p['name']:<34}{p['num_runs']:>5}{p['compile_s']:>10.0f}{p['run_s']:>8.0f}"
+            f"{p['steps_per_s_total']:>11,.0f}{reward:>14.1f}{mse:>8.3f}"
+        )
+    for entry in summary.get("programs", []):
+        if "error" in entry:
+            lines.append(f"{entry['name']:<34} {entry['error']}")
+    return lines
+
+
+def _report_lines(summary, programs, rows, table, order, execution, figures) -> list[str]:
+    lines = ["# Sweep report", ""]
+    if programs:
+        c = programs[0]["config"]
+        lines += [
+            f"- device: {summary.get('device', '?')}, jax {summary.get('jax', '?')}, date {summary.get('date', '?')}, "
+            f"commit {summary.get('git_commit', '?')}",
+            f"- command: `{summary.get('command', '?')}`",
+            f"- per run: {programs[0]['steps_per_run']:,} env steps; {c['num_envs']} envs × {c['unroll_length']} steps "
+            f"per update, {c['num_minibatches']} minibatches, {c['update_epochs']} epochs, "
+            f"sequences of {c['seq_len']}; "
+            f"mechanism {c['mechanism']}; evaluation of {c['num_eval_envs']} episodes every {c['eval_every']} updates; "
+            f"best parameters executed for {summary.get('episodes', '?')} deterministic episodes; "
+            f"{summary.get('seeds', '?')} seed(s)",
+            "",
+        ]
+    lines += ["## Programs", "", "```", *_short_table(summary, programs, rows), "```", ""]
+    lines += ["## Orderings against the paper (mean executed reward over η > 0)", ""]
+    if order:
+        lines += ["| task | paper's claim | ours | holds |", "|---|---|---|---|"]
+        lines += [f"| {o['task']} | {o['claim']} | {o['ours']} | {'yes' if o['holds'] else 'no'} |" for o in order]
+    else:
+        lines.append("(not enough methods ran to check any)")
+    lines += ["", "## Table 1 (clean observations: η = 0, σ = 0)", "", *_table1_lines(table), ""]
+    lines += [
+        "## Execution time per episode (one env, best parameters)",
+        "",
+        "| task | method | η | σ | agent + env s | agent alone s |",
+        "|---|---|---|---|---|---|",
+    ]
+    lines += [
+        f"| {e['task']} | {e['method']} | {e['eta']:g} | {e['sigma']:g} | {e['episode_s']:.3f} | {e['model_s']:.3f} |"
+        for e in execution
+    ]
+    lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]
+    return lines

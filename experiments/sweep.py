@@ -1,0 +1,335 @@
+"""The paper's experiments: the robustness sweep (Fig. 2, Fig. B1), Table 1, execution time.
+
+    python -m experiments.sweep --tasks ant,halfcheetah,hopper --out /tmp/sweep --archive $OUT/sweep.tar.gz
+    python -m experiments.sweep --tiny --out /tmp/sweep_tiny       # the CPU check: tiny sizes
+    python -m experiments.sweep --report /tmp/sweep                # redraw figures and tables only
+
+For every (task, method), **one compiled program** trains and evaluates all of its runs at
+once: ``bippo_jax.evaluate.make_protocol`` vmapped over (η, σ, seed) — by default
+η ∈ {0, .1, .2, .3} × σ ∈ {0.1, 1} × 3 seeds under the paper's MAR mechanism, 2M env steps
+per run. Table 1's methods ``bi`` and ``ei`` also run the clean setting (η = 0, σ = 0) in
+the same program; the oracle ``ppo`` sees clean observations whatever the setting, so it
+runs the clean setting only. The paper's protocol is the default: evaluate every
+``eval_every`` updates, keep the best parameters, execute them for 10 deterministic episodes.
+
+Run layout (``--layout gpu``, the default): the ``paper`` preset's PPO (γ 0.99, λ 0.95,
+clip 0.2, lr 3e-4, reward normalization, gradient clipping 0.5, shared first layer, 2×64
+networks, 1000-step episodes) at a sample layout that keeps a vmapped grid busy on one GPU:
+128 envs × 64 steps = 8,192 steps per update (the paper's Baselines used 2,048), 8
+minibatches of 64 sequences of 16 steps, 4 epochs (the paper: 10); an evaluation of 16
+episodes every 10 updates (81,920 steps; the paper saved a model every 2,048 steps).
+
+Each (task, method) is a worker process (``experiments.workers``): all compile at once,
+then take the GPU one at a time (``--priority``, default ``bi``, goes first once compiled).
+Writes into ``--out``: ``<task>_<method>.json`` per program (rows, curves, timings, config),
+then ``runs.csv``, ``curves.csv``, ``execution.csv``, ``summary.json`` and, through
+``experiments.report``, the figures, ``table1.md`` and ``report.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime
+import itertools
+import json
+import os
+import tempfile
+import time
+
+from experiments import workers
+
+TASKS = (
+    "halfcheetah",
+    "hopper",
+    "walker2d",
+    "ant",
+    "swimmer",
+    "reacher",
+    "inverted_double_pendulum",
+    "inverted_pendulum",
+)  # the paper's eight
+FIGURE_METHODS = ("fa", "bmi", "ei", "dr", "adr", "bi")  # Fig. 2's methods, in its order
+TABLE_METHODS = ("bi", "ei", "ppo")  # Table 1's (ACKTR is not implemented)
+CLEAN = (0.0, 0.0)  # η, σ of "complete and clean observations"
+LAYOUTS = {
+    "gpu": dict(
+        preset="paper",
+        total_steps=2_000_000,
+        num_envs=128,
+        unroll_length=64,
+        seq_len=16,
+        num_minibatches=8,
+        update_epochs=4,
+        eval_every=10,
+        num_eval_envs=16,
+    ),
+    # The CPU check: the same program at toy sizes (learns nothing; shows that it runs).
+    "tiny": dict(
+        preset="paper",
+        total_steps=2_048,
+        episode_length=50,
+        num_envs=8,
+        unroll_length=32,
+        seq_len=16,
+        num_minibatches=2,
+        update_epochs=2,
+        eval_every=3,
+        num_eval_envs=4,
+    ),
+}
+
+
+def settings_for(method: str, etas: list[float], sigmas: list[float], clean: bool) -> list[tuple[float, float]]:
+    """The (η, σ) a method runs: the grid, plus the clean setting for Table 1's methods;
+    the oracle only the clean setting (it never sees the corruption)."""
+    if method == "ppo":
+        return [CLEAN]
+    grid = list(itertools.product(etas, sigmas))
+    if clean and method in TABLE_METHODS and CLEAN not in grid:
+        grid.append(CLEAN)
+    return grid
+
+
+def program_overrides(layout: str, task: str, method: str, steps: int | None, extra: dict) -> dict:
+    overrides = {**LAYOUTS[layout], "env": task, "method": method, "mechanism": "mar"}
+    if steps is not None:
+        overrides["total_steps"] = steps
+    return {**overrides, **extra}
+
+
+def run_program(
+    name: str,
+    overrides: dict,
+    settings: list[tuple[float, float]],
+    num_seeds: int,
+    num_episodes: int,
+    turn=contextlib.nullcontext,
+) -> tuple[dict, dict]:
+    """Trains and evaluates one (task, method) grid in one program; ``turn()`` wraps the
+    device work that is timed. Returns (the JSON-able result, the BI episode trace arrays)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from bippo_jax.config import make_config
+    from bippo_jax.evaluate import make_protocol, record_episode, summarize, time_execution
+
+    config = make_config(overrides)
+    protocol = make_protocol(config, num_episodes)
+    grid = [(eta, sigma, seed) for (eta, sigma) in settings for seed in range(num_seeds)]
+    keys = jnp.stack([jax.random.PRNGKey(config.seed + seed) for _, _, seed in grid])
+    etas = jnp.asarray([g[0] for g in grid], jnp.float32)
+    sigmas = jnp.asarray([g[1] for g in grid], jnp.float32)
+    program = jax.jit(jax.vmap(protocol.run))
+    start = time.perf_counter()
+    compiled = program.lower(keys, etas, sigmas).compile()
+    compile_s = time.perf_counter() - start
+    print(f"[{name}] compiled {len(grid)} runs in {compile_s:.1f} s", flush=True)
+    with turn():
+        start = time.perf_counter()
+        result = jax.block_until_ready(compiled(keys, etas, sigmas))
+        run_s = time.perf_counter() - start
+    result = jax.tree.map(np.asarray, result)
+    steps_per_run = config.num_updates * config.steps_per_update
+    print(f"[{name}] trained and evaluated in {run_s:.1f} s", flush=True)
+
+    rows, curves = [], []
+    for i, (eta, sigma, seed) in enumerate(grid):
+        episodes = jax.tree.map(lambda x, i=i: x[i], result.episodes)
+        row = dict(task=config.env, method=config.method, eta=eta, sigma=sigma, seed=seed)
+        row.update(
+            best_eval_reward=float(result.best.eval_return[i]),
+            best_steps=int(result.best.update[i]) * config.steps_per_update,
+            final_eval_reward=float(result.eval_returns[i, -1]),
+            **summarize(episodes),
+            steps_per_s_per_run=steps_per_run / run_s,
+            finite=bool(np.all(np.isfinite(result.eval_returns[i]))),
+        )
+        rows.append(row)
+        for update, reward in zip(result.eval_updates[i], result.eval_returns[i], strict=True):
+            curves.append(
+                dict(task=config.env, method=config.method, eta=eta, sigma=sigma, seed=seed)
+                | dict(env_steps=int(update) * config.steps_per_update, eval_reward=float(reward))
+            )
+
+    # Execution time and the episode plot: the hardest setting's first seed, best parameters.
+    shown = max(range(len(grid)), key=lambda i: (grid[i][0], grid[i][1], -grid[i][2]))
+    best = jax.tree.map(lambda x: jnp.asarray(x[shown]), result.best)
+    setting = jax.tree.map(lambda x: jnp.asarray(x[shown]), result.state.setting)
+    key = jax.random.PRNGKey(config.seed)
+    timing = time_execution(
+        protocol.env, protocol.agent, best.params, best.norm, setting, key, config.episode_length, turn=turn
+    )
+    trace = jax.jit(record_episode, static_argnums=(0, 1, 6))(
+        protocol.env, protocol.agent, best.params, best.norm, setting, key, config.episode_length
+    )
+    trace_arrays = {f: np.asarray(getattr(trace, f)) for f in trace._fields if f != "inputs"}
+    out = dict(
+        name=name,
+        task=config.env,
+        method=config.method,
+        config=config.to_dict(),
+        num_runs=len(grid),
+        steps_per_run=steps_per_run,
+        compile_s=compile_s,
+        run_s=run_s,
+        steps_per_s_total=len(grid) * steps_per_run / run_s,
+        execution=dict(task=config.env, method=config.method, eta=grid[shown][0], sigma=grid[shown][1], **timing),
+        trace_setting=dict(eta=grid[shown][0], sigma=grid[shown][1], seed=grid[shown][2]),
+        rows=rows,
+        curves=curves,
+    )
+    return out, trace_arrays
+
+
+def worker(args: argparse.Namespace) -> None:
+    import numpy as np
+
+    spec = json.loads(args.spec)
+    priority = [p for p in args.priority.split(",") if p]
+    name = spec["name"]
+    result, trace = run_program(
+        name,
+        spec["overrides"],
+        [tuple(s) for s in spec["settings"]],
+        spec["num_seeds"],
+        spec["num_episodes"],
+        turn=lambda: workers.device_turn(name, priority, args.scratch),
+    )
+    if not np.all(np.isnan(trace["belief_mean"])):  # the episode plot shows beliefs only
+        np.savez_compressed(os.path.join(args.out, f"{name}_episode.npz"), **trace)
+    with open(os.path.join(args.out, f"{name}.json"), "w") as f:
+        json.dump(result, f, indent=2)
+
+
+def parse_list(text: str, kind=float) -> list:
+    return [kind(x) for x in text.split(",") if x.strip()]
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", default="ant,halfcheetah,hopper", help=f"comma-separated, of {', '.join(TASKS)}")
+    parser.add_argument("--methods", default=",".join(FIGURE_METHODS + ("ppo",)))
+    parser.add_argument("--etas", default="0,0.1,0.2,0.3")
+    parser.add_argument("--sigmas", default="0.1,1")
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=None, help="env steps per run (default: the layout's, 2M)")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes the best parameters are executed for")
+    parser.add_argument("--no-clean", action="store_true", help="skip the clean setting (Table 1)")
+    parser.add_argument("--layout", choices=sorted(LAYOUTS), default="gpu")
+    parser.add_argument("--tiny", action="store_true", help="--layout tiny --tasks inverted_pendulum --seeds 1")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, all runs")
+    parser.add_argument("--priority", default="bi", help="methods that take the device first once compiled")
+    parser.add_argument("--timeout", type=float, default=3600.0, help="seconds before unfinished workers are killed")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--archive", help="also write --out as this .tar.gz (the device returns at most 8 files)")
+    parser.add_argument("--report", action="store_true", help="only redraw the report from --out's results")
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
+    parser.add_argument("--spec", help=argparse.SUPPRESS)
+    parser.add_argument("--scratch", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.worker:
+        worker(args)
+        return
+    from experiments import report
+
+    if args.report:
+        report.write_all(args.out)
+        return
+    if args.tiny:
+        args.layout, args.tasks, args.seeds = "tiny", "inverted_pendulum", 1
+    specs = plan(parser, args)
+    os.makedirs(args.out, exist_ok=True)
+    for spec in specs:  # an earlier call's result into the same folder must not pass for this one's
+        for suffix in (".json", "_episode.npz"):
+            path = os.path.join(args.out, spec["name"] + suffix)
+            if os.path.exists(path):
+                os.remove(path)
+    # Workers share the GPU: none may take most of its memory up front.
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    scratch = tempfile.mkdtemp(prefix="sweep-")
+    started = time.perf_counter()
+    commands = {
+        s["name"]: ["experiments.sweep", "--out", args.out, "--worker", s["name"], "--spec", json.dumps(s)]
+        + ["--priority", ",".join(f"{t}_{m}" for t in parse_list(args.tasks, str) for m in args.priority.split(","))]
+        + ["--scratch", scratch]
+        for s in specs
+    }
+    status = workers.run_workers(commands, args.out, args.timeout)
+    write_summary(args, specs, status, time.perf_counter() - started)
+    report.write_all(args.out)
+    if args.archive:
+        workers.archive(args.out, args.archive)
+    with open(os.path.join(args.out, "table.txt")) as f:
+        print("\n" + f.read())
+
+
+def plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[dict]:
+    """One spec per (task, method); every config is validated here, before any worker compiles."""
+    from bippo_jax.config import METHOD_NAMES, ConfigError, make_config, parse_overrides
+
+    tasks, methods = parse_list(args.tasks, str), parse_list(args.methods, str)
+    for task in tasks:
+        if task not in TASKS:
+            parser.error(f"--tasks {task!r}: not one of the paper's tasks {', '.join(TASKS)}")
+    for method in methods:
+        if method not in METHOD_NAMES:
+            parser.error(f"--methods {method!r}: allowed {', '.join(METHOD_NAMES)}")
+    try:
+        etas, sigmas = parse_list(args.etas), parse_list(args.sigmas)
+    except ValueError as e:
+        parser.error(f"--etas/--sigmas: {e}")
+    if args.seeds <= 0 or args.episodes <= 0:
+        parser.error("--seeds and --episodes must be positive")
+    extra = parse_overrides(args.set)
+    specs = []
+    for task, method in itertools.product(tasks, methods):
+        overrides = program_overrides(args.layout, task, method, args.steps, extra)
+        settings = settings_for(method, etas, sigmas, clean=not args.no_clean)
+        try:
+            for eta, sigma in settings:
+                make_config({**overrides, "eta": eta, "sigma": sigma})
+        except ConfigError as e:
+            parser.error(f"{task} {method}: {e}")
+        specs.append(
+            dict(
+                name=f"{task}_{method}",
+                overrides=overrides,
+                settings=settings,
+                num_seeds=args.seeds,
+                num_episodes=args.episodes,
+            )
+        )
+    return specs
+
+
+def write_summary(args: argparse.Namespace, specs: list[dict], status: dict, wall_s: float) -> None:
+    import jax
+
+    summary = {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "device": jax.devices()[0].device_kind,
+        "jax": jax.__version__,
+        "git_commit": os.environ.get("GIT_COMMIT", "unknown"),
+        "command": "python -m experiments.sweep "
+        + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v not in (None, False, [], "")),
+        "layout": args.layout,
+        "seeds": args.seeds,
+        "episodes": args.episodes,
+        "wall_s": wall_s,
+        "programs": [],
+    }
+    for spec in specs:
+        path = os.path.join(args.out, f"{spec['name']}.json")
+        if os.path.exists(path):
+            summary["programs"].append({"name": spec["name"], "result": f"{spec['name']}.json"})
+        else:
+            why = "killed at the timeout" if status.get(spec["name"]) is None else f"exit {status.get(spec['name'])}"
+            summary["programs"].append({"name": spec["name"], "error": f"no result ({why}; see {spec['name']}.log)"})
+    with open(os.path.join(args.out, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
