@@ -1,0 +1,130 @@
+"""The paper's protocol (train, keep the best, execute it) and the evaluation metrics.
+
+One tiny BI-PPO protocol program, vmapped over two settings — clean (η = 0, σ = 0) and
+corrupted (η = 0.5, σ = 1) — serves the module; ``make_train`` of the same config and an
+outside ``execute`` of the kept parameters are the independent references.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bippo_jax.belief import Belief
+from bippo_jax.config import ConfigError, make_config
+from bippo_jax.evaluate import Snapshot, _keep_better, execute, make_protocol
+from bippo_jax.rollout import belief_calibration
+from bippo_jax.train import make_train
+
+ETAS, SIGMAS = (0.0, 0.5), (0.0, 1.0)
+NUM_EPISODES = 3
+
+
+@pytest.fixture(scope="module")
+def config():
+    return make_config(
+        dict(
+            method="bi",
+            mechanism="mar",
+            num_envs=4,
+            unroll_length=8,
+            seq_len=8,
+            num_minibatches=1,
+            update_epochs=1,
+            total_steps=5 * 32,  # 5 updates: two chunks of 2, then one of 1
+            episode_length=20,
+            eval_every=2,
+            num_eval_envs=4,
+        )
+    )
+
+
+@pytest.fixture(scope="module")
+def protocol(config):
+    return make_protocol(config, NUM_EPISODES)
+
+
+@pytest.fixture(scope="module")
+def result(protocol):
+    keys = jax.random.split(jax.random.PRNGKey(3), len(ETAS))
+    out = jax.jit(jax.vmap(protocol.run))(keys, jnp.asarray(ETAS), jnp.asarray(SIGMAS))
+    return keys, jax.tree.map(np.asarray, out)
+
+
+def test_protocol_trains_exactly_as_make_train(config, result):
+    keys, out = result
+    plain = make_train(dataclasses.replace(config, eval_every=0))
+    _, metrics = jax.jit(jax.vmap(plain))(keys, jnp.asarray(ETAS), jnp.asarray(SIGMAS))
+    assert set(out.metrics) == set(metrics)
+    for name, value in metrics.items():
+        np.testing.assert_allclose(out.metrics[name], np.asarray(value), rtol=1e-5, atol=1e-6, err_msg=name)
+
+
+def test_protocol_evaluates_after_every_chunk_and_keeps_the_first_best(result):
+    _, out = result
+    np.testing.assert_array_equal(out.eval_updates, [[2, 4, 5]] * len(ETAS))
+    for i in range(len(ETAS)):
+        first_best = int(np.argmax(out.eval_returns[i]))
+        assert out.best.eval_return[i] == out.eval_returns[i].max()
+        assert out.best.update[i] == out.eval_updates[i, first_best]
+
+
+def test_the_executed_episodes_are_those_of_the_kept_parameters(protocol, config, result):
+    keys, out = result
+    i = 1
+    best = jax.tree.map(lambda x: jnp.asarray(x[i]), out.best)
+    setting = jax.tree.map(lambda x: jnp.asarray(x[i]), out.state.setting)
+    again = execute(
+        protocol.env,
+        protocol.agent,
+        best.params,
+        best.norm,
+        setting,
+        jax.random.fold_in(keys[i], 1),
+        NUM_EPISODES,
+        config.episode_length,
+    )
+    for name in again._fields:
+        np.testing.assert_allclose(getattr(out.episodes, name)[i], np.asarray(getattr(again, name)), rtol=1e-5)
+
+
+def test_clean_beliefs_are_exact_and_corrupted_ones_are_scored(result):
+    _, out = result
+    e = out.episodes
+    assert e.reward.shape == e.imputation_mse.shape == (len(ETAS), NUM_EPISODES)
+    assert np.all(e.length >= 1) and np.all(e.length <= 20)
+    # η = 0, σ = 0: every component observed without noise, so μ_t = s_t exactly.
+    assert np.all(e.imputation_mse[0] < 1e-8) and np.all(e.belief_coverage[0] == 1.0)
+    # η = 0.5, σ = 1: the belief is off the clean state, scored with a finite NLL.
+    assert np.all(e.imputation_mse[1] > 1e-4)
+    assert np.all((e.belief_coverage[1] > 0.0) & (e.belief_coverage[1] <= 1.0))
+    assert np.all(np.isfinite(e.belief_nll))
+
+
+def test_belief_calibration_by_hand():
+    belief = Belief(mean=jnp.zeros(2), cov=jnp.diag(jnp.array([1.0, 4.0])))
+    nll, coverage = belief_calibration(belief, jnp.array([1.0, 5.0]))
+    expected = 0.5 * (1.0 + 25.0 / 4.0 + math.log(4.0) + 2 * math.log(2 * math.pi)) / 2
+    assert float(nll) == pytest.approx(expected, rel=1e-5)
+    assert float(coverage) == 0.5  # |1| <= 2·1 inside, |5| > 2·2 outside
+
+
+def test_keep_better_takes_strict_improvements_only():
+    old = Snapshot(params={"w": jnp.ones(2)}, norm=None, eval_return=jnp.array(5.0), update=jnp.array(2))
+    tie = Snapshot(params={"w": jnp.zeros(2)}, norm=None, eval_return=jnp.array(5.0), update=jnp.array(4))
+    better = tie._replace(eval_return=jnp.array(6.0))
+    assert int(_keep_better(old, tie).update) == 2
+    kept = _keep_better(old, better)
+    assert int(kept.update) == 4 and float(kept.params["w"][0]) == 0.0
+
+
+def test_protocol_needs_evaluations():
+    with pytest.raises(ConfigError, match="eval_every=0"):
+        make_protocol(make_config({"eval_every": 0}))
+    with pytest.raises(ConfigError, match="episodes=0"):
+        make_protocol(make_config({"eval_every": 2}), num_episodes=0)
