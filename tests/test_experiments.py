@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import json
+
+import numpy as np
+import pytest
+
 from bippo_jax.config import make_config
 from experiments import variants, workers
 
@@ -40,3 +45,98 @@ def test_reward_at_takes_the_last_evaluation_at_or_before_the_step():
     assert variants.reward_at(result, 250) == 2.0
     assert variants.reward_at(result, 300) == 3.0
     assert variants.reward_at(result, 50) != variants.reward_at(result, 50)  # NaN before the first
+
+
+def _row(task, method, eta, sigma, seed, reward, std=0.0, mse=0.1):
+    return dict(
+        task=task,
+        method=method,
+        eta=eta,
+        sigma=sigma,
+        seed=seed,
+        reward_mean=reward,
+        reward_std=std,
+        imputation_mse_mean=mse,
+        imputation_mse_std=0.0,
+    )
+
+
+def test_sweep_settings_and_plan_validate_before_compiling():
+    from experiments import sweep
+
+    assert sweep.settings_for("ppo", [0.0, 0.3], [1.0], clean=True) == [(0.0, 0.0)]
+    assert sweep.settings_for("bi", [0.0, 0.3], [1.0], clean=True) == [(0.0, 1.0), (0.3, 1.0), (0.0, 0.0)]
+    assert sweep.settings_for("fa", [0.0, 0.3], [1.0], clean=True) == [(0.0, 1.0), (0.3, 1.0)]
+    with pytest.raises(SystemExit):
+        sweep.main(["--tasks", "ant", "--set", "hidden_size=-1", "--out", "/nonexistent/never-created"])
+    with pytest.raises(SystemExit):
+        sweep.main(["--tasks", "humanoid", "--out", "/nonexistent/never-created"])
+    for layout in sweep.LAYOUTS:
+        for method in ("bi", "dr", "ppo"):
+            make_config(sweep.program_overrides(layout, "hopper", method, None, {}))
+
+
+def test_pooled_mean_and_std_are_those_of_all_episodes():
+    from experiments import report
+
+    episodes = [np.array([1.0, 3.0]), np.array([5.0, 9.0])]  # two seeds' executed episodes
+    rows = [dict(m=e.mean(), s=e.std()) for e in episodes]
+    mean, std = report.pooled(rows, "m", "s")
+    assert mean == pytest.approx(np.concatenate(episodes).mean())
+    assert std == pytest.approx(np.concatenate(episodes).std())
+
+
+def test_table1_takes_the_seed_mean_curve_and_the_first_step_over_the_threshold():
+    from experiments import report
+
+    curves = [
+        dict(task="hopper", method="bi", eta=0.0, sigma=0.0, seed=s, env_steps=step, eval_reward=r)
+        for s, rewards in enumerate([(1000, 2100, 1900), (1200, 1700, 2300)])
+        for step, r in zip((100, 200, 300), rewards, strict=True)
+    ]  # seed means 1100, 1900, 2100: over Hopper's 2000 first at 300
+    noise = dict(task="hopper", method="bi", eta=0.3, sigma=1.0, seed=0, env_steps=100, eval_reward=5000.0)
+    (entry,) = report.table1([dict(task="hopper")], curves + [noise])
+    assert entry["max_reward"] == pytest.approx(2100.0) and entry["steps_to_threshold"] == 300
+    assert entry["threshold"] == 2000 and entry["paper_max_reward"] == 3828
+    (never,) = report.table1([dict(task="hopper")], [dict(curves[0], eval_reward=10.0)])
+    assert never["steps_to_threshold"] == float("inf")
+
+
+def test_orderings_check_the_papers_pairs_over_corrupted_settings_only():
+    from experiments import report
+
+    rows = [
+        _row("ant", "bi", 0.3, 1.0, 0, 50.0),
+        _row("ant", "fa", 0.3, 1.0, 0, 60.0),
+        _row("ant", "bi", 0.0, 0.0, 0, 0.0),  # clean: not part of the comparison
+        _row("ant", "bmi", 0.3, 1.0, 0, 40.0),
+    ]
+    claims = {o["claim"]: o["holds"] for o in report.orderings(rows)}
+    assert claims == {"bi > fa": False, "bi > bmi": True, "bmi > fa": False}
+
+
+def test_report_writes_tables_and_figures_from_program_results(tmp_path):
+    from experiments import report
+
+    rows = [_row("hopper", m, e, s, 0, r) for m, r in (("bi", 30.0), ("fa", 20.0)) for e in (0.0, 0.3) for s in (1.0,)]
+    for method in ("bi", "fa"):
+        program = dict(
+            name=f"hopper_{method}",
+            task="hopper",
+            method=method,
+            num_runs=2,
+            compile_s=1.0,
+            run_s=2.0,
+            steps_per_s_total=10.0,
+            steps_per_run=1000,
+            config=make_config({}).to_dict(),
+            execution=dict(task="hopper", method=method, eta=0.3, sigma=1.0, episode_s=0.5, model_s=0.1),
+            rows=[r for r in rows if r["method"] == method],
+            curves=[],
+        )
+        (tmp_path / f"hopper_{method}.json").write_text(json.dumps(program))
+    report.write_all(str(tmp_path))
+    for name in ("runs.csv", "execution.csv", "fig2_hopper.png", "figB1_hopper.png", "report.md", "table.txt"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    text = (tmp_path / "report.md").read_text()
+    assert "| hopper | bi > fa | 30.0 vs 20.0 | yes |" in text
