@@ -241,6 +241,48 @@ def test_load_policy_is_jittable_uses_the_mask_and_carries_the_belief(uninterrup
     assert best_fn(obs, mask, state)[0].shape == (1,)
 
 
+def test_evaluate_cli_executes_a_saved_run_under_test_settings(uninterrupted, tmp_path, capsys):
+    from bippo_jax import evaluate
+
+    out = tmp_path / "eval.json"
+    args = [uninterrupted, "eta=0,0.6", "sigma=0", "episodes=2", "seed=1", f"out={out}"]
+    assert evaluate.main(args) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["eta"], r["sigma"]) for r in rows] == [(0.0, 0.0), (0.6, 0.0)]
+    assert all(r["method"] == "bi" and r["train_eta"] == 0.1 and r["episodes"] == 2 for r in rows)
+    clean, corrupted = rows
+    assert clean["imputation_mse_mean"] < 1e-8 and clean["belief_coverage"] == 1.0  # μ = s when all is seen
+    assert corrupted["imputation_mse_mean"] > clean["imputation_mse_mean"]
+    assert all(r["episode_s"] > 0 and r["model_s"] > 0 for r in rows)
+    assert "| 0.6 | 0 |" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["eta=1.0"], "eta=1.0: the missing ratio must lie in [0, 1)"),
+        (["sigma=-1"], "sigma=-1.0: the noise factor must be >= 0"),
+        (["episodes=0"], "episodes='0': expected an integer >= 1"),
+        (["nope=1"], "unknown key(s) nope; allowed: which"),
+        (["which=99"], "checkpoint '99' not found"),
+    ],
+)
+def test_evaluate_cli_rejects_bad_input_before_compiling(uninterrupted, args, message, capsys):
+    from bippo_jax import evaluate
+
+    assert evaluate.main([uninterrupted, *args]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_evaluate_cli_needs_a_run_folder(tmp_path, capsys):
+    from bippo_jax import evaluate
+
+    assert evaluate.main([str(tmp_path / "missing")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert evaluate.main([str(tmp_path)]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
+
 # ---- host-side pieces without a compiled program ---------------------------------
 
 
