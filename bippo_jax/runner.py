@@ -25,6 +25,7 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from bippo_jax import checkpoint, run_io
@@ -49,10 +50,10 @@ class _Relay:
 
 @dataclasses.dataclass(frozen=True)
 class Programs:
-    """The jitted pieces of one config, vmapped over seeds: ``init(keys)`` and ``run(state, n)``."""
+    """The jitted pieces of one config, vmapped over seeds: ``init(keys)`` and ``run(state, n, first_update)``."""
 
     init: Callable[[jax.Array], TrainState]
-    run: Callable[[TrainState, int], tuple[TrainState, dict[str, jax.Array]]]
+    run: Callable[..., tuple[TrainState, dict[str, jax.Array]]]  # (state, n, first_update)
     relay: _Relay
     agent: Agent
 
@@ -68,7 +69,9 @@ def program_config(config: Config) -> Config:
 def programs(config: Config) -> Programs:
     relay = _Relay()
     trainer = make_trainer(config, progress_fn=relay)
-    run = jax.jit(lambda state, n: jax.vmap(lambda s: trainer.run(s, n))(state), static_argnums=1)
+    # ``first`` (the update the chunk starts after) is shared by the seeds: unbatched, so the
+    # evaluation's cond is not turned into a select that evaluates after every update.
+    run = jax.jit(lambda state, n, first: jax.vmap(lambda s: trainer.run(s, n, first))(state), static_argnums=1)
     return Programs(init=jax.jit(jax.vmap(trainer.init)), run=run, relay=relay, agent=trainer.agent)
 
 
@@ -102,9 +105,9 @@ class _Worker:
         return self._result["value"]
 
 
-def _compute(program: Callable[[TrainState], Any], state: TrainState) -> Any:
+def _compute(program: Callable[..., Any], state: TrainState, first_update: jax.Array) -> Any:
     """One chunk, returned once its results are computed (not merely dispatched)."""
-    return jax.block_until_ready(program(state))
+    return jax.block_until_ready(program(state, first_update))
 
 
 def chunk_sizes(start: int, num_updates: int, every: int) -> list[int]:
@@ -216,7 +219,8 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
         def compile_all():
             if run.state is None:
                 run.state = program.init(keys)
-            return {n: program.run.lower(run.state, n).compile() for n in set(sizes)}
+            first = jnp.int32(run.update)
+            return {n: program.run.lower(run.state, n, first).compile() for n in set(sizes)}
 
         print(
             f"compiling the training program (chunks of {'/'.join(map(str, sorted(set(sizes))))} updates; "
@@ -234,7 +238,7 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
         start = time.perf_counter()
         for n in sizes:
             first = run.update + 1
-            busy = _Worker(functools.partial(_compute, compiled[n], run.state))
+            busy = _Worker(functools.partial(_compute, compiled[n], run.state, jnp.int32(run.update)))
             (new_state, metrics), interrupted = _wait_or_finish(busy, first, first + n - 1)
             metrics = {k: np.asarray(v) for k, v in metrics.items()}
             run.history = _concat(run.history, metrics)

@@ -195,14 +195,18 @@ class Trainer(NamedTuple):
     """The training program in pieces (see ``make_trainer``)."""
 
     init: Callable[..., TrainState]  # (key, eta=None, sigma=None) -> TrainState
-    run: Callable[[TrainState, int], tuple[TrainState, dict[str, jax.Array]]]  # (state, n) -> (state, [n] metrics)
+    # (state, n, first_update=None) -> (state, [n] metrics)
+    run: Callable[..., tuple[TrainState, dict[str, jax.Array]]]
     agent: Agent
     env: Any
 
 
 def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] | None = None) -> Trainer:
     """Builds the jitted pieces ``init(key, eta=None, sigma=None) -> TrainState`` and
-    ``run(state, n) -> (state after n more updates, metrics)`` (``n`` static).
+    ``run(state, n, first_update=None) -> (state after n more updates, metrics)`` (``n``
+    static). ``first_update`` is ``state.update`` given separately: when the state is
+    vmapped (seeds) but the number is not, the evaluation schedule stays unbatched and
+    evaluations run only when due (see ``maybe_evaluate``); it must equal ``state.update``.
 
     ``metrics`` maps each name in ``metric_names(config)`` to an array [n]. ``eta`` and
     ``sigma`` default to the config's values and may be traced (vmapped) arrays.
@@ -249,6 +253,12 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
     names = metric_names(config)
 
     def maybe_evaluate(state: TrainState, params, norm, update, key):
+        """The evaluation when ``update`` is due (1, every eval_every, the last), else the carried one.
+
+        Under ``vmap`` (seeds, settings) a ``lax.cond`` whose predicate is batched becomes a
+        select that runs the evaluation after *every* update; ``run``'s ``first_update``
+        keeps ``update`` unbatched so that the cond stays a cond.
+        """
         if config.eval_every == 0:
             return state.eval_return
         due = (update == 1) | (update % config.eval_every == 0) | (update == config.num_updates)
@@ -268,7 +278,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             lambda: state.eval_return,
         )
 
-    def update_step(state: TrainState, _):
+    def update_step(state: TrainState, scheduled_update):
         key, k_rollout, k_epochs, k_eval, k_bootstrap = jax.random.split(state.key, 5)
         env_carry, transitions, start_states, episodes = rollout(
             env,
@@ -356,7 +366,8 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             env_carry = env_carry._replace(agent_state=renormalize(env_carry.agent_state, state.norm, norm))
 
         update = state.update + 1
-        eval_return = maybe_evaluate(state, params, norm, update, k_eval)
+        schedule = update if scheduled_update is None else scheduled_update  # the same number, maybe unbatched
+        eval_return = maybe_evaluate(state, params, norm, schedule, k_eval)
         # Episodes end in bursts (all envs start together): between bursts, report the last.
         last_return = jnp.where(
             episodes.count > 0, episodes.return_sum / jnp.maximum(episodes.count, 1.0), state.last_return
@@ -412,8 +423,11 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             discounted_return=split_envs(jnp.zeros((config.num_envs,))),
         )
 
-    def run_updates(state: TrainState, num_updates: int):
-        return jax.lax.scan(update_step, state, None, length=num_updates)
+    def run_updates(state: TrainState, num_updates: int, first_update=None):
+        if first_update is None:
+            return jax.lax.scan(update_step, state, None, length=num_updates)
+        schedule = first_update + 1 + jnp.arange(num_updates, dtype=jnp.int32)
+        return jax.lax.scan(update_step, state, schedule)
 
     return Trainer(
         init=jax.jit(init_state),
@@ -435,7 +449,7 @@ def make_train(
     trainer = make_trainer(config, progress_fn)
 
     def train_fn(key: jax.Array, eta: jax.Array | float | None = None, sigma: jax.Array | float | None = None):
-        return trainer.run(trainer.init(key, eta, sigma), config.num_updates)
+        return trainer.run(trainer.init(key, eta, sigma), config.num_updates, 0)
 
     return jax.jit(train_fn)
 

@@ -7,6 +7,7 @@ over (seed, η), with the paper's MAR mechanism.
 from __future__ import annotations
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -101,3 +102,30 @@ def test_periodic_evaluation_runs_full_episodes_and_improves(trained):
     assert np.all(evals[:, -1] > evals[:, 0] + 10), evals
     assert np.all(evals[:, -1] > 50), evals[:, -1]
     assert np.all(evals <= 200)  # one episode of at most 200 steps, reward <= 1 per step
+
+
+def _count_conds(jaxpr) -> int:
+    """How many ``cond`` equations a jaxpr holds, in the jaxprs nested in its equations too."""
+    count = 0
+    for eqn in jaxpr.eqns:
+        count += eqn.primitive.name == "cond"
+        count += sum(_count_conds(sub) for sub in jax.extend.core.jaxprs_in_params(eqn.params))
+    return count
+
+
+def test_vmapped_training_evaluates_only_when_due(config):
+    """Under vmap over seeds the evaluation stays a cond on an unbatched update number (a
+    batched one turns it into a select that evaluates after every update)."""
+    from bippo_jax.train import make_trainer
+
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    trainer = make_trainer(config)
+    state = jax.eval_shape(jax.vmap(trainer.init), keys)
+    scheduled = jax.make_jaxpr(jax.vmap(lambda s: trainer.run(s, 2, 0)))(state).jaxpr
+    batched = jax.make_jaxpr(jax.vmap(lambda s: trainer.run(s, 2)))(state).jaxpr
+    one_seed = jax.eval_shape(trainer.init, keys[0])
+    unbatched = jax.make_jaxpr(lambda s: trainer.run(s, 2))(one_seed).jaxpr
+    # One seed: the evaluation is a cond. Seeds with a batched update number: it became a
+    # select (one cond fewer). Seeds with the shared schedule: it stays a cond.
+    assert _count_conds(batched) == _count_conds(unbatched) - 1
+    assert _count_conds(scheduled) == _count_conds(unbatched)
