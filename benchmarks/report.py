@@ -37,7 +37,10 @@ def _git(*args: str) -> str | None:
 def metadata(config: dict[str, Any]) -> dict[str, Any]:
     """Device, library versions, date, git commit and the benchmark's own config."""
     device = jax.devices()[0]
-    status = _git("status", "--porcelain")
+    # GIT_COMMIT wins when set: the GPU machine's copy of the tree may carry a stale .git
+    # (on 2026-12-15 it reported f969dd2, dirty, for a run of 411ea10).
+    commit = os.environ.get("GIT_COMMIT")
+    status = None if commit else _git("status", "--porcelain")
     return {
         "device": device.platform,
         "device_kind": device.device_kind,
@@ -49,8 +52,7 @@ def metadata(config: dict[str, Any]) -> dict[str, Any]:
         "mujoco_mjx": _version("mujoco-mjx"),
         "python": platform.python_version(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        # No .git on a copied tree (the GPU machine): GIT_COMMIT may name the commit instead.
-        "git_commit": _git("rev-parse", "HEAD") or os.environ.get("GIT_COMMIT"),
+        "git_commit": commit or _git("rev-parse", "HEAD"),
         "git_dirty": None if status is None else bool(status),
         "command": sys.argv,
         "config": config,

@@ -224,6 +224,10 @@ def orderings(rows: list[dict]) -> list[dict]:
     return out
 
 
+def _seconds(entry: dict, key: str) -> str:
+    return f"{entry[key]:.3f}" if key in entry else "— (not measured)"
+
+
 def _fmt_steps(x: float) -> str:
     return "∞" if math.isinf(x) else f"{x / 1e3:,.0f}k"
 
@@ -329,7 +333,8 @@ def _report_lines(summary, programs, rows, table, order, execution, figures) -> 
         "|---|---|---|---|---|---|",
     ]
     lines += [
-        f"| {e['task']} | {e['method']} | {e['eta']:g} | {e['sigma']:g} | {e['episode_s']:.3f} | {e['model_s']:.3f} |"
+        f"| {e['task']} | {e['method']} | {e['eta']:g} | {e['sigma']:g} | {_seconds(e, 'episode_s')} "
+        f"| {_seconds(e, 'model_s')} |"
         for e in execution
     ]
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]

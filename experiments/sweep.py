@@ -19,8 +19,15 @@ networks, 1000-step episodes) at a sample layout that keeps a vmapped grid busy 
 minibatches of 64 sequences of 16 steps, 4 epochs (the paper: 10); an evaluation of 16
 episodes every 10 updates (81,920 steps; the paper saved a model every 2,048 steps).
 
-Each (task, method) is a worker process (``experiments.workers``): all compile at once,
-then take the GPU one at a time (``--priority``, default ``bi``, goes first once compiled).
+Each (task, method) is a worker process (``experiments.workers``): all compile at once
+(CPU work) and then share the GPU. On an H200 (2026-12-15) these programs were bound by
+the latency of their sequential steps, not by the GPU's throughput: the oracle's single
+run of 1M Hopper steps took 205 s alone. So by default the programs run concurrently,
+and their steps/s and execution times are those of a shared device; ``--exclusive`` runs
+them one at a time (``--priority``, default ``bi``, first once compiled) for unshared
+timings. If that holds, more seeds in a program should cost little extra wall time
+(not measured yet).
+A program's result is written as soon as its grid is done, before its timings.
 Writes into ``--out``: ``<task>_<method>.json`` per program (rows, curves, timings, config),
 then ``runs.csv``, ``curves.csv``, ``execution.csv``, ``summary.json`` and, through
 ``experiments.report``, the figures, ``table1.md`` and ``report.md``.
@@ -36,6 +43,7 @@ import json
 import os
 import tempfile
 import time
+from collections.abc import Callable
 
 from experiments import workers
 
@@ -104,10 +112,13 @@ def run_program(
     settings: list[tuple[float, float]],
     num_seeds: int,
     num_episodes: int,
+    save: Callable[[dict, dict | None], None],
     turn=contextlib.nullcontext,
-) -> tuple[dict, dict]:
+) -> None:
     """Trains and evaluates one (task, method) grid in one program; ``turn()`` wraps the
-    device work that is timed. Returns (the JSON-able result, the BI episode trace arrays)."""
+    device work. ``save(result, trace)`` is called as soon as the grid is done (the result
+    without timings), then again with the execution time and the BI episode trace, so a
+    time limit that cuts the second phase keeps the first."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -152,19 +163,8 @@ def run_program(
                 dict(task=config.env, method=config.method, eta=eta, sigma=sigma, seed=seed)
                 | dict(env_steps=int(update) * config.steps_per_update, eval_reward=float(reward))
             )
-
     # Execution time and the episode plot: the hardest setting's first seed, best parameters.
     shown = max(range(len(grid)), key=lambda i: (grid[i][0], grid[i][1], -grid[i][2]))
-    best = jax.tree.map(lambda x: jnp.asarray(x[shown]), result.best)
-    setting = jax.tree.map(lambda x: jnp.asarray(x[shown]), result.state.setting)
-    key = jax.random.PRNGKey(config.seed)
-    timing = time_execution(
-        protocol.env, protocol.agent, best.params, best.norm, setting, key, config.episode_length, turn=turn
-    )
-    trace = jax.jit(record_episode, static_argnums=(0, 1, 6))(
-        protocol.env, protocol.agent, best.params, best.norm, setting, key, config.episode_length
-    )
-    trace_arrays = {f: np.asarray(getattr(trace, f)) for f in trace._fields if f != "inputs"}
     out = dict(
         name=name,
         task=config.env,
@@ -175,32 +175,54 @@ def run_program(
         compile_s=compile_s,
         run_s=run_s,
         steps_per_s_total=len(grid) * steps_per_run / run_s,
-        execution=dict(task=config.env, method=config.method, eta=grid[shown][0], sigma=grid[shown][1], **timing),
+        execution=dict(task=config.env, method=config.method, eta=grid[shown][0], sigma=grid[shown][1]),
         trace_setting=dict(eta=grid[shown][0], sigma=grid[shown][1], seed=grid[shown][2]),
         rows=rows,
         curves=curves,
     )
-    return out, trace_arrays
+    save(out, None)
+
+    best = jax.tree.map(lambda x: jnp.asarray(x[shown]), result.best)
+    setting = jax.tree.map(lambda x: jnp.asarray(x[shown]), result.state.setting)
+    key = jax.random.PRNGKey(config.seed)
+    timing = time_execution(
+        protocol.env, protocol.agent, best.params, best.norm, setting, key, config.episode_length, turn=turn
+    )
+    out["execution"].update(timing)
+    trace = jax.jit(record_episode, static_argnums=(0, 1, 6))(
+        protocol.env, protocol.agent, best.params, best.norm, setting, key, config.episode_length
+    )
+    save(out, {f: np.asarray(getattr(trace, f)) for f in trace._fields if f != "inputs"})
 
 
 def worker(args: argparse.Namespace) -> None:
     import numpy as np
 
     spec = json.loads(args.spec)
-    priority = [p for p in args.priority.split(",") if p]
     name = spec["name"]
-    result, trace = run_program(
+
+    def save(result: dict, trace: dict | None) -> None:
+        if trace is not None and not np.all(np.isnan(trace["belief_mean"])):  # the plot shows beliefs only
+            np.savez_compressed(os.path.join(args.out, f"{name}_episode.npz"), **trace)
+        path = os.path.join(args.out, f"{name}.json")
+        with open(path + ".tmp", "w") as f:
+            json.dump(result, f, indent=2)
+        os.replace(path + ".tmp", path)
+
+    if args.exclusive:
+        priority = [p for p in args.priority.split(",") if p]
+        turn = lambda: workers.device_turn(name, priority, args.scratch)  # noqa: E731
+    else:
+        turn = contextlib.nullcontext
+    run_program(
         name,
         spec["overrides"],
         [tuple(s) for s in spec["settings"]],
         spec["num_seeds"],
         spec["num_episodes"],
-        turn=lambda: workers.device_turn(name, priority, args.scratch),
+        save,
+        turn=turn,
     )
-    if not np.all(np.isnan(trace["belief_mean"])):  # the episode plot shows beliefs only
-        np.savez_compressed(os.path.join(args.out, f"{name}_episode.npz"), **trace)
-    with open(os.path.join(args.out, f"{name}.json"), "w") as f:
-        json.dump(result, f, indent=2)
 
 
 def parse_list(text: str, kind=float) -> list:
@@ -220,7 +242,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--layout", choices=sorted(LAYOUTS), default="gpu")
     parser.add_argument("--tiny", action="store_true", help="--layout tiny --tasks inverted_pendulum --seeds 1")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, all runs")
-    parser.add_argument("--priority", default="bi", help="methods that take the device first once compiled")
+    parser.add_argument(
+        "--exclusive",
+        action="store_true",
+        help="run the programs on the device one at a time (unshared timings; default: concurrently)",
+    )
+    parser.add_argument("--priority", default="bi", help="with --exclusive: methods that go first once compiled")
     parser.add_argument("--timeout", type=float, default=3600.0, help="seconds before unfinished workers are killed")
     parser.add_argument("--out", required=True)
     parser.add_argument("--archive", help="also write --out as this .tar.gz (the device returns at most 8 files)")
@@ -254,6 +281,7 @@ def main(argv: list[str] | None = None) -> None:
         s["name"]: ["experiments.sweep", "--out", args.out, "--worker", s["name"], "--spec", json.dumps(s)]
         + ["--priority", ",".join(f"{t}_{m}" for t in parse_list(args.tasks, str) for m in args.priority.split(","))]
         + ["--scratch", scratch]
+        + (["--exclusive"] if args.exclusive else [])
         for s in specs
     }
     status = workers.run_workers(commands, args.out, args.timeout)

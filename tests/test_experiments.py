@@ -130,7 +130,8 @@ def test_report_writes_tables_and_figures_from_program_results(tmp_path):
             steps_per_s_total=10.0,
             steps_per_run=1000,
             config=make_config({}).to_dict(),
-            execution=dict(task="hopper", method=method, eta=0.3, sigma=1.0, episode_s=0.5, model_s=0.1),
+            execution=dict(task="hopper", method=method, eta=0.3, sigma=1.0)
+            | (dict(episode_s=0.5, model_s=0.1) if method == "bi" else {}),  # fa: cut before its timing
             rows=[r for r in rows if r["method"] == method],
             curves=[],
         )
@@ -140,3 +141,4 @@ def test_report_writes_tables_and_figures_from_program_results(tmp_path):
         assert (tmp_path / name).stat().st_size > 0, name
     text = (tmp_path / "report.md").read_text()
     assert "| hopper | bi > fa | 30.0 vs 20.0 | yes |" in text
+    assert "| hopper | bi | 0.3 | 1 | 0.500 | 0.100 |" in text and "| hopper | fa | 0.3 | 1 | — (not measured)" in text
