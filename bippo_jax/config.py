@@ -78,9 +78,10 @@ class Config:
       model_hidden_size: units of BI's transition network and EI's predictor (0 =
         hidden_size); with a shared first layer it must equal hidden_size.
     PPO and the joint objective J = −L_policy + λv·L_value − λp·L_model
-      learning_rate, adam_eps, max_grad_norm, gamma, gae_lambda, clip_eps,
-      entropy_coef, value_coef (λv), model_coef (λp), reward_scaling (rewards are
-      multiplied by it), max_grad_norm (``inf`` = no clipping).
+      learning_rate, adam_eps, gamma, gae_lambda, clip_eps, entropy_coef, value_coef
+      (λv), model_coef (λp), reward_scaling (rewards are multiplied by it), max_grad_norm
+      (each of J's two parts, the actor-critic's and the imputer's, has its gradient
+      clipped to this global norm on its own; ``inf`` = none).
       normalize_rewards: divide rewards by the running std of the discounted return
         (OpenAI Baselines' VecNormalize, which the paper's PPO used).
       normalize_observations: running mean/std over *observed* entries only.

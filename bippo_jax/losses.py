@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import optax
 
 
 def gae(
@@ -62,6 +63,29 @@ def value_loss(values: jax.Array, targets: jax.Array) -> jax.Array:
     return 0.5 * jnp.mean((values - targets) ** 2)
 
 
+def actor_critic_objective(
+    policy_objective: jax.Array, value_term: jax.Array, entropy: jax.Array, value_coef: float, entropy_coef: float
+) -> jax.Array:
+    """The actor-critic's part of J: −L^policy + λv L^value − c_H H[π]."""
+    return -policy_objective + value_coef * value_term - entropy_coef * entropy
+
+
+def clip_each_by_global_norm(gradients, max_norm: float):
+    """Σ_k g_k · min(1, c / ‖g_k‖): each term's gradient clipped to global norm c on its own.
+
+    J's parts live on different scales: the model's log-likelihood sharpens without bound as
+    the noise Σε → 0 (σ = 0, nothing missing), and its gradient grows with it. Clipping their
+    sum would let that gradient take the whole norm budget and all but stop the policy's
+    learning (BI-PPO reached 539 instead of 1000 on clean inverted_pendulum; 2026-12-15).
+    """
+    clipped = []
+    for g in gradients:
+        norm = optax.global_norm(g)
+        scale = jnp.minimum(1.0, max_norm / jnp.maximum(norm, 1e-12))
+        clipped.append(jax.tree.map(lambda x, scale=scale: x * scale, g))
+    return jax.tree.map(lambda *xs: sum(xs), *clipped)
+
+
 def joint_objective(
     policy_objective: jax.Array,
     value_term: jax.Array,
@@ -72,4 +96,5 @@ def joint_objective(
     entropy_coef: float,
 ) -> jax.Array:
     """J = −L^policy + λv L^value − λp L̂^model − c_H H[π] (minimized)."""
-    return -policy_objective + value_coef * value_term - model_coef * model_log_lik - entropy_coef * entropy
+    actor_critic = actor_critic_objective(policy_objective, value_term, entropy, value_coef, entropy_coef)
+    return actor_critic - model_coef * model_log_lik

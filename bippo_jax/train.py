@@ -119,10 +119,8 @@ def make_agent(config: Config, obs_dim: int, action_dim: int) -> Agent:
 
 
 def make_optimizer(config: Config) -> optax.GradientTransformation:
-    adam = optax.adam(config.learning_rate, eps=config.adam_eps)
-    if config.max_grad_norm == float("inf"):
-        return adam
-    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
+    """Adam; gradient clipping (``max_grad_norm``) happens per term of J in ``gradients``."""
+    return optax.adam(config.learning_rate, eps=config.adam_eps)
 
 
 def _to_sequences(x: jax.Array) -> jax.Array:
@@ -132,7 +130,9 @@ def _to_sequences(x: jax.Array) -> jax.Array:
 
 
 def minibatch_loss(agent: Agent, config: Config, params, batch: Batch, noise_var: jax.Array, key: jax.Array):
-    """J on one minibatch of sequences; returns (J, metrics). ``key`` draws the entropy estimate."""
+    """J's two parts on one minibatch of sequences: (terms [2], metrics) with terms =
+    (−L^policy + λv L^value − c_H H, −λp L̂^model), J = their sum. ``key`` draws the
+    entropy estimate."""
     t = batch.transitions
     _, out = jax.vmap(agent.unroll, in_axes=(None, 0, 0, None))(params, batch.start_state, t.inp, noise_var)
     log_prob = policy.distribution(out.loc, out.log_std).log_prob(t.action)
@@ -143,15 +143,10 @@ def minibatch_loss(agent: Agent, config: Config, params, batch: Batch, noise_var
     )
     value_term = losses.value_loss(out.value, batch.targets)
     model_log_lik = -jnp.mean(out.imputation.loss)
-    objective = losses.joint_objective(
-        policy_objective,
-        value_term,
-        model_log_lik,
-        entropy,
-        config.value_coef,
-        config.model_coef,
-        config.entropy_coef,
+    actor_critic = losses.actor_critic_objective(
+        policy_objective, value_term, entropy, config.value_coef, config.entropy_coef
     )
+    terms = jnp.stack([actor_critic, -config.model_coef * model_log_lik])
     metrics = dict(
         policy_objective=policy_objective,
         value_loss=value_term,
@@ -160,7 +155,27 @@ def minibatch_loss(agent: Agent, config: Config, params, batch: Batch, noise_var
         approx_kl=approx_kl,
         clip_fraction=clip_fraction,
     )
-    return objective, metrics
+    return terms, metrics
+
+
+def gradients(loss_fn: Callable[..., Any], max_grad_norm: float, params, *args):
+    """(∇J, metrics, ‖∇J‖) with J = the sum of ``loss_fn``'s terms; with a finite
+    ``max_grad_norm`` each term's gradient is clipped to it on its own
+    (``losses.clip_each_by_global_norm``). The per-term gradients come from one backward
+    pass vmapped over the two cotangents."""
+    if max_grad_norm == float("inf"):
+        (_, metrics), grads = jax.value_and_grad(lambda p: _summed(loss_fn(p, *args)), has_aux=True)(params)
+        return grads, metrics, optax.global_norm(grads)
+    terms, pullback, metrics = jax.vjp(lambda p: loss_fn(p, *args), params, has_aux=True)
+    (per_term,) = jax.vmap(pullback)(jnp.eye(terms.shape[0], dtype=terms.dtype))
+    split = [jax.tree.map(lambda g, k=k: g[k], per_term) for k in range(terms.shape[0])]
+    joint_norm = optax.global_norm(jax.tree.map(lambda g: g.sum(0), per_term))
+    return losses.clip_each_by_global_norm(split, max_grad_norm), metrics, joint_norm
+
+
+def _summed(terms_and_metrics):
+    terms, metrics = terms_and_metrics
+    return terms.sum(), metrics
 
 
 def normalize_rewards(rewards, dones, stats, discounted_return, gamma, clip=10.0):
@@ -236,10 +251,11 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
     def sgd_step(carry, inputs):
         minibatch, key = inputs
         params, opt_state, noise_var = carry
-        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, minibatch, noise_var, key)
+        grads, metrics, metrics["grad_norm"] = gradients(
+            loss_fn, config.max_grad_norm, params, minibatch, noise_var, key
+        )
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
-        metrics["grad_norm"] = optax.global_norm(grads)
         return (params, opt_state, noise_var), metrics
 
     def epoch(carry, key, batch: Batch):

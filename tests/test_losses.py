@@ -70,3 +70,14 @@ def test_normalizer_never_observed_dimension_is_identity():
     stats = normalization.update_stats(normalization.init_stats(2), jnp.ones((4, 2)), jnp.array([[1, 0]] * 4, bool))
     np.testing.assert_allclose(normalization.std(stats), [normalization.STD_MIN, 1.0])
     np.testing.assert_allclose(stats.mean, [1.0, 0.0])
+
+
+def test_each_term_is_clipped_on_its_own():
+    """A huge model gradient must not shrink the actor-critic's (a joint clip would)."""
+    actor_critic = {"w": jnp.array([0.3, 0.4]), "m": jnp.zeros(1)}  # norm 0.5: under the clip
+    model = {"w": jnp.zeros(2), "m": jnp.array([100.0])}  # norm 100: clipped to 1
+    clipped = losses.clip_each_by_global_norm([actor_critic, model], 1.0)
+    np.testing.assert_allclose(clipped["w"], [0.3, 0.4], rtol=1e-6)
+    np.testing.assert_allclose(clipped["m"], [1.0], rtol=1e-6)
+    joint = {"w": jnp.array([0.3, 0.4]), "m": jnp.array([100.0])}
+    np.testing.assert_allclose(losses.clip_each_by_global_norm([joint], 1.0)["w"], [0.003, 0.004], rtol=1e-4)
