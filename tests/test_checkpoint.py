@@ -133,8 +133,15 @@ def test_ctrl_c_finishes_the_chunk_saves_it_and_resume_completes_the_run(uninter
         return original_wait(self)
 
     monkeypatch.setattr(runner._Worker, "wait", wait_with_ctrl_c)
-    assert cli(tmp_path) == runner.INTERRUPTED
+    # Python's own SIGINT handler (KeyboardInterrupt), whatever an imported library installed:
+    # in one full-suite run (2026-12-15) the raised SIGINT never became a KeyboardInterrupt.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        status = cli(tmp_path)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     err = capsys.readouterr().err
+    assert status == runner.INTERRUPTED, (calls, previous, err[-2000:])
     assert "interrupted: finishing updates 3..4" in err and "stopped at update 4" in err and "resume=" in err
     run_dir = only_run_dir(tmp_path)
     assert [c.update for c in checkpoint.list_checkpoints(run_dir)] == [2, 4]
