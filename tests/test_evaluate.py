@@ -40,6 +40,7 @@ def config():
             episode_length=20,
             eval_every=2,
             num_eval_envs=4,
+            max_grad_norm=float("inf"),  # one backward pass: a smaller program to compile
         )
     )
 

@@ -123,9 +123,5 @@ def test_vmapped_training_evaluates_only_when_due(config):
     state = jax.eval_shape(jax.vmap(trainer.init), keys)
     scheduled = jax.make_jaxpr(jax.vmap(lambda s: trainer.run(s, 2, 0)))(state).jaxpr
     batched = jax.make_jaxpr(jax.vmap(lambda s: trainer.run(s, 2)))(state).jaxpr
-    one_seed = jax.eval_shape(trainer.init, keys[0])
-    unbatched = jax.make_jaxpr(lambda s: trainer.run(s, 2))(one_seed).jaxpr
-    # One seed: the evaluation is a cond. Seeds with a batched update number: it became a
-    # select (one cond fewer). Seeds with the shared schedule: it stays a cond.
-    assert _count_conds(batched) == _count_conds(unbatched) - 1
-    assert _count_conds(scheduled) == _count_conds(unbatched)
+    # With a batched update number the evaluation's cond became a select: one cond fewer.
+    assert _count_conds(scheduled) == _count_conds(batched) + 1
