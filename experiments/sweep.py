@@ -13,7 +13,7 @@ runs the clean setting only. The paper's protocol is the default: evaluate every
 ``eval_every`` updates, keep the best parameters, execute them for 10 deterministic episodes.
 
 Run layout (``--layout gpu``, the default): the ``paper`` preset's PPO (γ 0.99, λ 0.95,
-clip 0.2, lr 3e-4, reward normalization, gradient clipping 0.5, shared first layer, 2×64
+clip 0.2, lr 3e-4, reward normalization, gradient clipping 0.5 (per part of J), shared first layer, 2×64
 networks, 1000-step episodes) at a sample layout that keeps a vmapped grid busy on one GPU:
 128 envs × 64 steps = 8,192 steps per update (the paper's Baselines used 2,048), 8
 minibatches of 64 sequences of 16 steps, 4 epochs (the paper: 10); an evaluation of 16
