@@ -17,9 +17,9 @@ so ``jax.vmap(train_fn, in_axes=(None, 0))(key, etas)`` trains a robustness curv
 
 ``make_trainer(config)`` exposes the same program in two pieces for host code that must
 stop between updates (checkpoints, resume): ``init(key, eta, sigma) -> TrainState`` and
-``run(state, n) -> (state, metrics [n])``, a ``lax.scan`` of the very same update step, so
-``run(run(init(key), a), b)`` continues the random stream exactly where one scan of a + b
-updates would be.
+``run(state, n, first_update=None) -> (state, metrics [n])``, a ``lax.scan`` of the very
+same update step, so ``run(run(init(key), a), b)`` continues the random stream exactly where
+one scan of a + b updates would be.
 
 Command line: ``python -m bippo_jax.train env=ant eta=0.3`` (see ``bippo_jax.cli``).
 """
