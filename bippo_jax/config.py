@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from typing import Any
 
 ENV_NAMES = (
@@ -363,6 +362,16 @@ def _choice(key: str, value: Any, allowed: tuple[str, ...]) -> None:
         raise ConfigError(f"{key}={value!r} is unknown; allowed: {', '.join(allowed)}")
 
 
+def check_corruption(etas, sigmas) -> None:
+    """ConfigError naming the first η outside [0, 1) (NaN included) or σ < 0."""
+    for eta in etas:
+        if not 0.0 <= eta < 1.0:
+            raise ConfigError(f"eta={eta}: the missing ratio must lie in [0, 1)")
+    for sigma in sigmas:
+        if not sigma >= 0.0:
+            raise ConfigError(f"sigma={sigma}: the noise factor must be >= 0")
+
+
 def validate(config: Config) -> None:
     """Raises ConfigError naming the first bad key; checks sizes divide."""
     c = config
@@ -375,10 +384,7 @@ def validate(config: Config) -> None:
     _choice("backend", c.backend, BACKENDS)
     if c.env == "swimmer" and c.resolved_backend == "mjx":
         raise ConfigError("backend='mjx' has no swimmer in Brax; use backend=generalized")
-    if not (0.0 <= c.eta < 1.0) or math.isnan(c.eta):
-        raise ConfigError(f"eta={c.eta}: the missing ratio must lie in [0, 1)")
-    if not c.sigma >= 0.0:
-        raise ConfigError(f"sigma={c.sigma}: the noise factor must be >= 0")
+    check_corruption([c.eta], [c.sigma])
     for key in (
         "episode_length",
         "action_repeat",

@@ -41,7 +41,7 @@ import numpy as np
 from bippo_jax import normalization
 from bippo_jax.agent import Agent
 from bippo_jax.belief import Belief
-from bippo_jax.config import Config, ConfigError
+from bippo_jax.config import Config, ConfigError, check_corruption, parse_overrides
 from bippo_jax.rollout import (
     Corruption,
     EpisodeMetrics,
@@ -186,7 +186,7 @@ class EpisodeTrace(NamedTuple):
     inputs: Any  # the agent's StepInput [T, ...], normalized (for timing the agent alone)
 
 
-def record_episode(env, agent: Agent, params, norm, setting: Corruption, key, episode_length: int) -> EpisodeTrace:
+def _record_episode(env, agent: Agent, params, norm, setting: Corruption, key, episode_length: int) -> EpisodeTrace:
     """Runs one deterministic episode in one environment and keeps every step."""
     k_reset, k_steps = jax.random.split(key)
     carry = reset(env, agent, params, k_reset, 1, setting)
@@ -227,9 +227,13 @@ def _agent_alone(agent, params, inputs, noise_var):
     return agent.unroll(params, agent.initial_state(params), inputs, noise_var)[1].loc
 
 
-# Jitted once per (env, agent, length): settings and parameters are arguments, not constants.
+# Jitted once per (env, agent, length): settings and parameters are arguments, not constants,
+# so timing an episode and then plotting the same one compile its program once.
+record_episode = jax.jit(_record_episode, static_argnums=(0, 1, 6))
+record_episode.__doc__ = """``record_episode(env, agent, params, norm, setting, key, episode_length) -> EpisodeTrace``:
+one deterministic episode in one environment, every step kept (jitted; env, agent and
+length static)."""
 _episode_program = jax.jit(_episode_reward, static_argnums=(0, 1, 6))
-_record_program = jax.jit(record_episode, static_argnums=(0, 1, 6))
 _agent_program = jax.jit(_agent_alone, static_argnums=0)
 
 
@@ -253,7 +257,7 @@ def time_execution(
     ``turn()`` wraps the timed calls only (e.g. a lock on a device shared between processes).
     """
     args = (env, agent, params, norm, setting, key, episode_length)
-    inputs = _record_program(*args).inputs
+    inputs = record_episode(*args).inputs
     noise_var = noise_variance(norm, setting.sigma)
     episode = _episode_program.lower(*args).compile()
     model = _agent_program.lower(agent, params, inputs, noise_var).compile()
@@ -305,7 +309,7 @@ def evaluate_run(
     config = run.config
     etas = [config.eta] if etas is None else list(etas)
     sigmas = [config.sigma] if sigmas is None else list(sigmas)
-    check_setting(etas, sigmas)
+    check_corruption(etas, sigmas)
     grid = list(itertools.product(etas, sigmas))
     env = make_env(config.env, config.resolved_backend, config.episode_length, config.action_repeat)
     key = jax.random.PRNGKey(seed)
@@ -328,16 +332,6 @@ def evaluate_run(
             row.update(time_execution(env, run.agent, run.params, run.norm, setting, key, config.episode_length))
         rows.append(row)
     return rows
-
-
-def check_setting(etas: Sequence[float], sigmas: Sequence[float]) -> None:
-    """ConfigError naming the first η outside [0, 1) or σ < 0."""
-    for eta in etas:
-        if not 0.0 <= eta < 1.0:
-            raise ConfigError(f"eta={eta}: the missing ratio must lie in [0, 1)")
-    for sigma in sigmas:
-        if not sigma >= 0.0:
-            raise ConfigError(f"sigma={sigma}: the noise factor must be >= 0")
 
 
 USAGE = """usage: python -m bippo_jax.evaluate RUN_DIR [key=value ...]
@@ -376,8 +370,6 @@ def _count(key: str, text: str, minimum: int) -> int:
 
 def parse_args(argv: Sequence[str]) -> tuple[str, dict[str, Any]]:
     """(run_dir, evaluate_run keyword arguments + 'out'); ConfigError on bad input."""
-    from bippo_jax.config import parse_overrides
-
     if not argv or "=" in argv[0]:
         raise ConfigError("give the run folder first: python -m bippo_jax.evaluate RUN_DIR [key=value ...]")
     run_dir, overrides = argv[0], parse_overrides(list(argv[1:]))
@@ -391,7 +383,7 @@ def parse_args(argv: Sequence[str]) -> tuple[str, dict[str, Any]]:
         kwargs["etas"] = _floats("eta", overrides["eta"])
     if "sigma" in overrides:
         kwargs["sigmas"] = _floats("sigma", overrides["sigma"])
-    check_setting(kwargs.get("etas", []), kwargs.get("sigmas", []))
+    check_corruption(kwargs.get("etas", []), kwargs.get("sigmas", []))
     kwargs["num_episodes"] = _count("episodes", overrides.get("episodes", "10"), 1)
     kwargs["seed"] = _count("seed", overrides.get("seed", "0"), 0)
     kwargs["seed_index"] = _count("seed_index", overrides.get("seed_index", "0"), 0)

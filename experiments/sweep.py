@@ -189,7 +189,7 @@ def run_program(
         protocol.env, protocol.agent, best.params, best.norm, setting, key, config.episode_length, turn=turn
     )
     out["execution"].update(timing)
-    trace = jax.jit(record_episode, static_argnums=(0, 1, 6))(
+    trace = record_episode(  # the episode time_execution ran: its program is compiled already
         protocol.env, protocol.agent, best.params, best.norm, setting, key, config.episode_length
     )
     save(out, {f: np.asarray(getattr(trace, f)) for f in trace._fields if f != "inputs"})
