@@ -21,7 +21,7 @@ import numpy as np
 # bippo_jax before any JAX computation: its import sizes XLA's CPU thread pool.
 import bippo_jax  # noqa: F401  (import order)
 from benchmarks import brax_ppo
-from bippo_jax.config import Config, make_config
+from bippo_jax.config import Config, make_config, parse_overrides
 from bippo_jax.corruption import init_mar_coefficients
 from bippo_jax.envs import default_backend, make_env, observation_size
 from bippo_jax.methods import StepInput
@@ -129,29 +129,37 @@ def env_dims(env_name: str, episode_length: int) -> tuple[int, int]:
     return observation_size(env), env.action_size
 
 
+def parse_method(spec: str) -> tuple[str, dict[str, str]]:
+    """``bi:refilter=epoch:seq_len=8`` -> ("bi", {"refilter": "epoch", "seq_len": "8"}): a method
+    and config overrides on top of the benchmark's layout (a row's name is the whole spec)."""
+    method, *settings = spec.split(":")
+    return method, parse_overrides(settings)
+
+
 def trainer_config(sizes: Sizes, method: str, env: str, num_envs: int) -> Config:
-    """The gpu preset at the benchmark's sample layout (Brax's), for ``updates`` updates."""
+    """The gpu preset at the benchmark's sample layout (Brax's), for ``updates`` updates;
+    ``method`` may carry overrides (``parse_method``)."""
+    method, overrides = parse_method(method)
     if sizes.steps_per_update % num_envs:
         raise ValueError(f"steps per update {sizes.steps_per_update} do not split over {num_envs} envs")
     unroll = sizes.steps_per_update // num_envs
     seq_len = max(d for d in range(1, min(sizes.seq_len, unroll) + 1) if unroll % d == 0)
-    return make_config(
-        dict(
-            preset="gpu",
-            env=env,
-            method=method,
-            mechanism="mar",
-            eta=ETA,
-            sigma=SIGMA,
-            episode_length=sizes.episode_length,
-            num_envs=num_envs,
-            unroll_length=unroll,
-            seq_len=seq_len,
-            num_minibatches=sizes.num_minibatches,
-            total_steps=sizes.updates * sizes.steps_per_update,
-            eval_every=0,
-        )
+    layout = dict(
+        preset="gpu",
+        env=env,
+        method=method,
+        mechanism="mar",
+        eta=ETA,
+        sigma=SIGMA,
+        episode_length=sizes.episode_length,
+        num_envs=num_envs,
+        unroll_length=unroll,
+        seq_len=seq_len,
+        num_minibatches=sizes.num_minibatches,
+        total_steps=sizes.updates * sizes.steps_per_update,
+        eval_every=0,
     )
+    return make_config({**layout, **overrides})
 
 
 def measure_ceiling(sizes: Sizes, env_name: str, num_envs: int, corrupt: bool) -> dict:
@@ -269,10 +277,11 @@ def measure_filter(config: Config, obs_dim: int, action_dim: int, env_label: str
     def model_loss(imputer_params, p, inputs):  # inputs [N, L, ...]
         p = {**p, "imputer": imputer_params}
 
-        def unroll_one(state, sequence):
-            return jax.lax.scan(lambda s, i: imputer_step(p, s, i), state, sequence)
+        def replay_one(state, sequence):  # as Agent.replay: states forward only, then all steps at once
+            _, before = agent.states_before(jax.lax.stop_gradient(p), state, sequence, noise_var)
+            return jax.vmap(lambda s, i: imputer_step(p, s, i))(before, sequence)
 
-        _, imputation = jax.vmap(unroll_one)(starts(p, minibatch), inputs)
+        _, imputation = jax.vmap(replay_one)(starts(p, minibatch), inputs)
         return jnp.mean(imputation.loss)
 
     def update_filter(p, inputs):  # inputs [num_minibatches, N, L, ...]: one epoch's minibatches

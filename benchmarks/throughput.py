@@ -64,6 +64,7 @@ from benchmarks.measure import (
     measure_ceiling,
     measure_filter,
     measure_trainer,
+    parse_method,
     trainer_config,
 )
 from bippo_jax.config import METHOD_NAMES
@@ -186,7 +187,7 @@ class Bench:
                 brax = self.lookup("brax_ppo", env=r["env"], num_envs=r["num_envs"])
                 r["ratio_to_ceiling"] = r["steps_per_s"] / ceiling["steps_per_s"] if ceiling else None
                 r["ratio_to_brax"] = r["steps_per_s"] / brax["steps_per_s"] if brax and r["num_seeds"] == 1 else None
-            if r["name"] == "bi" and r["num_seeds"] == 1:
+            if r["kind"] == "trainer" and r["config"]["method"] == "bi" and r["num_seeds"] == 1:
                 r.update(self._filter_share(r))
             out.append(r)
         return out
@@ -195,7 +196,8 @@ class Bench:
         share = {}
         match = dict(env=bi["env"], num_envs=bi["num_envs"], obs_dim=bi["obs_dim"])
         rollout, update = self.lookup("bi_filter_rollout", **match), self.lookup("bi_filter_update", **match)
-        if rollout and update:
+        # the isolated filter rows re-filter per minibatch (refilter=minibatch)
+        if rollout and update and bi["config"]["refilter"] == "minibatch":
             per_update_s = bi["config"]["num_envs"] * bi["config"]["unroll_length"] / bi["steps_per_s"]
             share["filter_share"] = (rollout["run_s"] + update["run_s"]) / per_update_s
         for ref_name in ("zero", "ppo"):
@@ -211,7 +213,12 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, Sizes]:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", default="headline", help=f"comma-separated: {', '.join(SUITES)}, or all")
     parser.add_argument("--tiny", action="store_true", help="CPU test sizes (inverted_pendulum, 16 envs, ...)")
-    parser.add_argument("--methods", default=DEFAULT_METHODS, help="our methods in the headline suite")
+    parser.add_argument(
+        "--methods",
+        default=DEFAULT_METHODS,
+        help="our methods in the headline suite; a method may carry config overrides, "
+        "e.g. bi:refilter=epoch (the row is named by the whole spec)",
+    )
     parser.add_argument("--no-brax", action="store_true", help="skip Brax's PPO (the headline's reference row)")
     parser.add_argument("--env", help="task of the headline, envs and seeds suites")
     parser.add_argument("--num-envs", type=int, help="envs of the headline suite")
@@ -270,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         jax.config.update("jax_compilation_cache_dir", cache_dir)
     methods = []
     for method in args.methods.split(","):
-        if method in METHOD_NAMES:
+        if parse_method(method)[0] in METHOD_NAMES:
             methods.append(method)
         else:
             print(f"skipping method {method!r}: not in bippo_jax.config.METHOD_NAMES {METHOD_NAMES}")

@@ -78,3 +78,47 @@ class Agent:
             return self.step(params, carry, inp, noise_var)
 
         return jax.lax.scan(body, state, inputs)
+
+    def replay(self, params, state, inputs: StepInput, noise_var: jax.Array) -> tuple[Any, AgentOutput]:
+        """``unroll``'s values and gradients, with the time steps computed in parallel where
+        the method allows it: the update's way of re-running a stored sequence.
+
+        If the imputer carries its state under a stop-gradient (``trains_through_state`` is
+        False: BI-PPO's belief, EI's prediction, FA's last values, or no state at all), the
+        gradient of any loss on the outputs has no path along the sequence, so
+
+          1. the states s_0 … s_{T−1} entering each step are computed forward only, by a
+             ``lax.scan`` of the imputer under ``stop_gradient(params)`` (no residuals kept
+             for a backward pass), and
+          2. every step t = step(params, s_{t−1}, x_t) then runs at once, ``vmap``ped over T,
+
+        which gives the same outputs, with the same gradient, as ``unroll`` (tested), but turns
+        the sequential backward pass into one batched one. The final state comes back as a
+        value only (under the stop-gradient), as the update never differentiates it. An LSTM (``dr``, ``adr``) trains
+        through its state (truncated BPTT), so it is unrolled as is.
+        """
+        if self.imputer.trains_through_state:
+            return self.unroll(params, state, inputs, noise_var)
+        last, states_before = self.states_before(jax.lax.stop_gradient(params), state, inputs, noise_var)
+        return last, self.parallel_steps(params, states_before, inputs, noise_var)
+
+    def parallel_steps(self, params, states_before, inputs: StepInput, noise_var: jax.Array) -> AgentOutput:
+        """``step`` at every time step at once, given the state entering each ([T, ...])."""
+        return jax.vmap(self.step, in_axes=(None, 0, 0, None))(params, states_before, inputs, noise_var)[1]
+
+    def states_before(self, params, state, inputs: StepInput, noise_var: jax.Array) -> tuple[Any, Any]:
+        """(state after the last step, the states entering steps 0 … T−1 stacked [T, ...]):
+        the imputer alone, scanned over a time-major sequence; nothing to scan for a
+        stateless method."""
+        if not jax.tree.leaves(state):
+            length = jax.tree.leaves(inputs)[0].shape[0]
+            return state, jax.tree.map(lambda x: jnp.broadcast_to(x, (length,) + x.shape), state)
+
+        def first_layer(s):
+            return self.actor_critic.apply(params["actor_critic"], s, method=ActorCritic.first_layer)
+
+        def body(carry, inp):
+            new, _ = self.imputer.step(params["imputer"], carry, inp, noise_var, first_layer)
+            return new, carry
+
+        return jax.lax.scan(body, state, inputs)

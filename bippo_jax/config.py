@@ -33,6 +33,7 @@ BACKENDS = ("auto", "mjx", "generalized", "positional", "spring")
 PRESETS = ("auto", "cpu", "paper", "gpu")
 POLICIES = ("gaussian", "tanh_gaussian")  # bippo_jax.policy.POLICIES (config imports no JAX)
 ACTIVATIONS = ("tanh", "swish")  # bippo_jax.networks.ACTIVATIONS
+REFILTER = ("minibatch", "epoch")
 
 
 class ConfigError(ValueError):
@@ -88,6 +89,16 @@ class Config:
         bootstrap) with the current parameters and redo GAE, as Brax's PPO does (inside
         each minibatch) and Andrychowicz et al. 2021 recommend; else GAE once per update
         on the rollout's values (Baselines, the paper). Costs one forward pass per epoch.
+      refilter: when the update recomputes the carried imputer states (BI's beliefs, EI's
+        and FA's imputations) with the current model (Algorithm 1, line 14):
+        ``minibatch``, every minibatch re-filters its sequences from their stored starts
+        with the parameters of its own gradient step; ``epoch``, the whole batch is
+        re-filtered once at the start of every epoch and that epoch's minibatches take the
+        state entering each step from it (the local approximation's ψ' is then the epoch's
+        starting parameters). Either way each step's prediction, update and loss use the
+        current parameters; ``epoch`` does the same filtering work in one batched pass
+        instead of num_minibatches sequential ones. ``dr``/``adr`` train through their
+        state and always unroll each minibatch's sequences.
     Sizes (per seed)
       total_steps: env steps per seed (rounded down to whole updates, at least one).
       num_envs: parallel environments. unroll_length: steps per env per update.
@@ -152,6 +163,7 @@ class Config:
     normalize_rewards: bool = True
     normalize_observations: bool = True
     recompute_advantages: bool = False
+    refilter: str = "minibatch"
 
     total_steps: int = 100_000
     num_envs: int = 32
@@ -381,6 +393,7 @@ def validate(config: Config) -> None:
     _choice("belief_features", c.belief_features, BELIEF_FEATURES)
     _choice("policy", c.policy, POLICIES)
     _choice("activation", c.activation, ACTIVATIONS)
+    _choice("refilter", c.refilter, REFILTER)
     _choice("backend", c.backend, BACKENDS)
     if c.env == "swimmer" and c.resolved_backend == "mjx":
         raise ConfigError("backend='mjx' has no swimmer in Brax; use backend=generalized")

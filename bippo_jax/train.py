@@ -73,6 +73,9 @@ class Batch(NamedTuple):
     start_state: Any
     advantages: jax.Array
     targets: jax.Array
+    # [N, L, ...] the imputer state entering every step, when the epoch re-filtered the
+    # whole batch at its start (``refilter=epoch``); None: each minibatch replays its own.
+    step_states: Any = None
 
 
 LOSS_METRICS = ("policy_objective", "value_loss", "model_nll", "entropy", "approx_kl", "clip_fraction")
@@ -134,7 +137,10 @@ def minibatch_loss(agent: Agent, config: Config, params, batch: Batch, noise_var
     (−L^policy + λv L^value − c_H H, −λp L̂^model), J = their sum. ``key`` draws the
     entropy estimate."""
     t = batch.transitions
-    _, out = jax.vmap(agent.unroll, in_axes=(None, 0, 0, None))(params, batch.start_state, t.inp, noise_var)
+    if batch.step_states is None:
+        _, out = jax.vmap(agent.replay, in_axes=(None, 0, 0, None))(params, batch.start_state, t.inp, noise_var)
+    else:
+        out = jax.vmap(agent.parallel_steps, in_axes=(None, 0, 0, None))(params, batch.step_states, t.inp, noise_var)
     log_prob = policy.distribution(out.loc, out.log_std).log_prob(t.action)
     entropy = policy.entropy(config.policy, out.loc, out.log_std, key).mean()
     advantages = losses.normalize_advantages(batch.advantages)
@@ -239,6 +245,8 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
     num_sequences = config.num_sequences
     minibatch_size = num_sequences // config.num_minibatches
     observes_clean = agent.imputer.observes_clean
+    # An LSTM trains through its state, so its sequences are always unrolled whole.
+    refilter_per_epoch = config.refilter == "epoch" and not agent.imputer.trains_through_state
     loss_fn = functools.partial(minibatch_loss, agent, config)
 
     def update_normalizer(norm, transitions: Transition):
@@ -348,7 +356,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             The whole batch is re-run forward (for BI: re-filtered) from its stored start
             states, and the bootstrap value too, then GAE as after the rollout.
             """
-            _, out = jax.vmap(agent.unroll, in_axes=(None, 0, 0, None))(
+            _, out = jax.vmap(agent.replay, in_axes=(None, 0, 0, None))(
                 params, batch.start_state, batch.transitions.inp, noise_var
             )
             fresh_bootstrap = bootstrap_value(agent, params, state.norm, state.setting, env_carry, k_bootstrap)
@@ -365,10 +373,21 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         assert batch.advantages.shape == (num_sequences, config.seq_len), batch.advantages.shape
         noise_var = noise_variance(state.norm, state.setting.sigma)
 
+        def refiltered(params, batch: Batch, noise_var) -> Batch:
+            """The state entering every step, from each sequence's stored start, under the
+            epoch's starting parameters (forward only): ``refilter=epoch``."""
+            _, states = jax.vmap(agent.states_before, in_axes=(None, 0, 0, None))(
+                jax.lax.stop_gradient(params), batch.start_state, batch.transitions.inp, noise_var
+            )
+            return batch._replace(step_states=states)
+
         def run_epoch(carry, key):  # carry = (params, opt_state, noise_var)
-            if not config.recompute_advantages:
-                return epoch(carry, key, batch)
-            return epoch(carry, key, with_fresh_advantages(carry[0], batch, noise_var))
+            epoch_batch = batch
+            if config.recompute_advantages:
+                epoch_batch = with_fresh_advantages(carry[0], epoch_batch, noise_var)
+            if refilter_per_epoch:
+                epoch_batch = refiltered(carry[0], epoch_batch, noise_var)
+            return epoch(carry, key, epoch_batch)
 
         (params, opt_state, _), sgd_metrics = jax.lax.scan(
             run_epoch,

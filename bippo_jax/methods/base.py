@@ -49,6 +49,10 @@ FirstLayer = Callable[[jax.Array], jax.Array]
 class Imputer(Protocol):
     name: str
     observes_clean: bool  # True only for the oracle: the normalizer then sees clean s_t
+    # True if a loss's gradient flows through the carried state (an LSTM: truncated BPTT);
+    # False if the state is carried under a stop-gradient or holds no parameters, which lets
+    # the update replay a stored sequence's steps in parallel (``Agent.replay``).
+    trains_through_state: bool
 
     def init(self, key: jax.Array, obs_dim: int, action_dim: int) -> Any:
         """The method's own parameters (a pytree; may be empty)."""

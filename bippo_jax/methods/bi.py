@@ -59,6 +59,7 @@ class BeliefImputer:
     share_first_layer: bool = True
     name: str = "bi"
     observes_clean: bool = False
+    trains_through_state: bool = False  # the state is carried under a stop-gradient (or has no parameters)
 
     def _modules(self, obs_dim: int):
         return (

@@ -20,6 +20,7 @@ class ObservationImputer:
 
     name: str
     observes_clean: bool
+    trains_through_state: bool = False  # no state
 
     def init(self, key, obs_dim, action_dim):
         return {}

@@ -29,6 +29,7 @@ class RecurrentImputer:
     name: str  # "dr" or "adr"
     lstm_size: int = 64
     observes_clean: bool = False
+    trains_through_state: bool = True  # truncated BPTT through (c, h)
 
     @property
     def uses_action(self) -> bool:

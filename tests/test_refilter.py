@@ -1,0 +1,62 @@
+"""``refilter``: the update's re-filtering per minibatch (default) or once per epoch.
+
+With one minibatch per epoch the epoch's starting parameters are the gradient step's, so
+both must train identically (this checks that the batch-wide re-filtering starts every
+sequence from its stored belief and lines each step up with its own inputs after the
+shuffle); with several minibatches the later ones see beliefs from earlier parameters, so
+the runs must differ, a little.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from bippo_jax.config import ConfigError, make_config
+from bippo_jax.train import make_train
+
+LOSSES = ("policy_objective", "value_loss", "model_nll", "approx_kl", "grad_norm")
+
+
+def run(refilter: str, minibatches: int):
+    config = make_config(
+        dict(
+            env="inverted_pendulum",
+            backend="spring",
+            method="bi",
+            mechanism="mar",
+            eta=0.3,
+            total_steps=3 * 16 * 32,
+            num_envs=16,
+            unroll_length=32,
+            seq_len=8,
+            num_minibatches=minibatches,
+            update_epochs=2,
+            refilter=refilter,
+        )
+    )
+    state, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(3))
+    return state, jax.tree.map(np.asarray, metrics)
+
+
+@pytest.mark.parametrize("minibatches", [1, 4])
+def test_refilter_per_epoch(minibatches):
+    base_state, base = run("minibatch", minibatches)
+    state, per_epoch = run("epoch", minibatches)
+    for name in LOSSES:
+        assert np.all(np.isfinite(per_epoch[name])), name
+    if minibatches == 1:
+        for name in LOSSES:
+            np.testing.assert_allclose(per_epoch[name], base[name], rtol=2e-4, atol=1e-6, err_msg=name)
+        jax.tree.map(
+            lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6), state.params, base_state.params
+        )
+    else:
+        assert not np.allclose(per_epoch["model_nll"], base["model_nll"], rtol=1e-6, atol=0)
+        np.testing.assert_allclose(per_epoch["model_nll"][0], base["model_nll"][0], rtol=0.05)
+
+
+def test_refilter_rejects_unknown_values():
+    with pytest.raises(ConfigError, match="refilter='update' is unknown; allowed: minibatch, epoch"):
+        make_config({"refilter": "update"})
