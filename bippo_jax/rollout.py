@@ -265,19 +265,29 @@ def run_episodes(
     with_beliefs = belief_stats and isinstance(carry.agent_state, Belief)
     zeros = jnp.zeros((num_envs,))
 
-    def step(state, k):
-        carry, alive, sums = state
-        carry, (transition, _) = env_step(env, agent, params, norm, setting, carry, k, deterministic)
+    step_keys = jax.random.split(k_steps, episode_length)
+
+    def step(state):
+        t, carry, alive, sums = state
+        carry, (transition, _) = env_step(env, agent, params, norm, setting, carry, step_keys[t], deterministic)
         nll, coverage = zeros, zeros
         if with_beliefs:
             nll, coverage = jax.vmap(belief_calibration)(carry.agent_state, transition.inp.clean_obs)
         increments = (transition.env_reward, jnp.ones_like(zeros), transition.imputation_sq_error, nll, coverage)
         sums = tuple(total + alive * x for total, x in zip(sums, increments, strict=True))
         alive = alive * (1.0 - (transition.termination + transition.truncation > 0))
-        return (carry, alive, sums), None
+        return t + 1, carry, alive, sums
 
-    init = (carry, jnp.ones((num_envs,)), (zeros,) * 5)
-    (_, _, sums), _ = jax.lax.scan(step, init, jax.random.split(k_steps, episode_length))
+    def running(state):
+        t, _, alive, _ = state
+        return (t < episode_length) & jnp.any(alive > 0)
+
+    # Stop once every first episode has ended: later steps would add alive·x = 0, so the
+    # sums equal those of all episode_length steps, and failing policies (a hopper falls in
+    # tens of steps) are evaluated in tens of steps. Under vmap the loop runs until the
+    # last batch member is done.
+    init = (jnp.int32(0), carry, jnp.ones((num_envs,)), (zeros,) * 5)
+    _, _, _, sums = jax.lax.while_loop(running, step, init)
     reward, length, sq_error, nll, coverage = sums
     per_step = lambda total: total / jnp.maximum(length, 1.0)  # noqa: E731
     missing = jnp.full((num_envs,), jnp.nan)
