@@ -286,9 +286,11 @@ def main(argv: list[str] | None = None) -> None:
     }
     status = workers.run_workers(commands, args.out, args.timeout)
     write_summary(args, specs, status, time.perf_counter() - started)
-    report.write_all(args.out)
-    if args.archive:
-        workers.archive(args.out, args.archive)
+    try:
+        report.write_all(args.out)
+    finally:  # what the workers wrote comes back even if the report fails
+        if args.archive:
+            workers.archive(args.out, args.archive)
     with open(os.path.join(args.out, "table.txt")) as f:
         print("\n" + f.read())
 
