@@ -34,6 +34,7 @@ PRESETS = ("auto", "cpu", "paper", "gpu")
 POLICIES = ("gaussian", "tanh_gaussian")  # bippo_jax.policy.POLICIES (config imports no JAX)
 ACTIVATIONS = ("tanh", "swish")  # bippo_jax.networks.ACTIVATIONS
 REFILTER = ("minibatch", "epoch")
+PREDICT_COVARIANCE = ("model", "linearized")
 
 
 class ConfigError(ValueError):
@@ -62,6 +63,10 @@ class Config:
       belief_features: how the belief enters policy and value: ``mean`` (μ only),
         ``diag`` (μ and the standard deviations √diag Σ), ``cholesky`` (μ and the
         lower-triangular Cholesky factor of Σ).
+      predict_covariance: BI's predicted covariance: ``model``, Σ̃_{t+1} = f^Σ(μ_t, a_t)
+        (the paper: the belief's own Σ_t is not carried forward), or ``linearized``,
+        Σ̃_{t+1} = J Σ_t Jᵀ + f^Σ(μ_t, a_t) with J = ∂f^μ/∂μ at μ_t (an extended Kalman
+        filter's predict; costs D forward-mode passes of the transition network per step).
       min_std: floor on the diagonal of the transition network's Cholesky factor G,
         in normalized units, so that f^Σ stays positive definite.
       num_imputations: K, the imputations BMI draws per step (actions averaged).
@@ -136,6 +141,7 @@ class Config:
 
     method: str = "bi"
     belief_features: str = "diag"
+    predict_covariance: str = "model"
     min_std: float = 1e-3
     num_imputations: int = 5
     lstm_size: int = 64
@@ -394,6 +400,7 @@ def validate(config: Config) -> None:
     _choice("policy", c.policy, POLICIES)
     _choice("activation", c.activation, ACTIVATIONS)
     _choice("refilter", c.refilter, REFILTER)
+    _choice("predict_covariance", c.predict_covariance, PREDICT_COVARIANCE)
     _choice("backend", c.backend, BACKENDS)
     if c.env == "swimmer" and c.resolved_backend == "mjx":
         raise ConfigError("backend='mjx' has no swimmer in Brax; use backend=generalized")

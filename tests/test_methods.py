@@ -151,3 +151,39 @@ def test_actor_critic_depth_width_and_activation_follow_the_config():
     )
     want = (h @ v["Dense_1"]["kernel"] + v["Dense_1"]["bias"])[0]
     np.testing.assert_allclose(paper.apply({"params": p}, s, extra)[2], want, rtol=1e-5)
+
+
+def test_bi_linearized_predict_carries_the_belief_covariance_through_the_jacobian():
+    """predict_covariance=linearized: Σ̃ = J Σ Jᵀ + f^Σ with J = ∂f^μ/∂μ, checked against a
+    central finite-difference Jacobian; the paper's ``model`` ignores Σ_{t−1}."""
+    rng = np.random.default_rng(4)
+    nothing_seen = step_input(np.zeros(D), np.zeros(D), False, prev_action=jnp.asarray([0.3, -0.7]))
+    noise_var = jnp.full((D,), 1e-4)
+    mean = jnp.asarray(rng.normal(size=D), jnp.float32)
+    root = rng.normal(size=(D, D)) * 0.5
+    previous = Belief(mean=mean, cov=jnp.asarray(root @ root.T + 0.1 * np.eye(D), jnp.float32))
+    point = Belief(mean=mean, cov=jnp.zeros((D, D)))
+    linearized = make_agent(make_config({"method": "bi", "predict_covariance": "linearized"}), D, A)
+    paper = make_agent(make_config({"method": "bi"}), D, A)
+    params = linearized.init(jax.random.PRNGKey(2))
+    params = jax.tree.map(lambda x: x + 0.3 * jax.random.normal(jax.random.PRNGKey(5), x.shape), params)
+
+    def prior(agent, belief):  # nothing observed: the posterior is the prior b̃
+        return agent.step(params, belief, nothing_seen, noise_var)[0]
+
+    noise_only = prior(linearized, point).cov  # Σ = 0 leaves f^Σ alone
+    np.testing.assert_allclose(noise_only, prior(paper, previous).cov, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(prior(paper, point).cov, prior(paper, previous).cov, rtol=1e-6)
+    step = 1e-2
+    columns = [
+        (
+            prior(linearized, point._replace(mean=mean + step * e)).mean
+            - prior(linearized, point._replace(mean=mean - step * e)).mean
+        )
+        / (2 * step)
+        for e in np.eye(D, dtype=np.float32)
+    ]
+    jacobian = np.stack([np.asarray(c) for c in columns], axis=1)
+    expected = jacobian @ np.asarray(previous.cov) @ jacobian.T + np.asarray(noise_only)
+    np.testing.assert_allclose(prior(linearized, previous).cov, expected, rtol=2e-3, atol=2e-4)
+    assert np.all(np.diagonal(prior(linearized, previous).cov) > np.diagonal(noise_only))

@@ -21,7 +21,7 @@ from bippo_jax.train import make_agent
 
 D, A, T = 5, 2, 7
 NOISE_VAR = jnp.full((D,), 0.05)
-METHODS = ["ppo", "zero", "fa", "ei", "bi", "bmi", "dr", "adr"]
+METHODS = ["ppo", "zero", "fa", "ei", "bi", "bi:predict_covariance=linearized", "bmi", "dr", "adr"]
 
 
 def sequence(seed=0) -> StepInput:
@@ -37,8 +37,11 @@ def sequence(seed=0) -> StepInput:
     )
 
 
-def make(method: str) -> Agent:
-    return make_agent(make_config({"method": method, "lstm_size": 8, "num_imputations": 3}), D, A)
+def make(spec: str) -> Agent:
+    """``method`` or ``method:key=value``."""
+    method, _, setting = spec.partition(":")
+    extra = dict([setting.split("=")]) if setting else {}
+    return make_agent(make_config({"method": method, "lstm_size": 8, "num_imputations": 3} | extra), D, A)
 
 
 def perturbed(params, seed=3):
@@ -76,13 +79,13 @@ def test_replay_matches_unroll_in_values_and_gradients(method):
     last_u, out_u = jax.jit(agent.unroll)(params, start, inputs, NOISE_VAR)
     last_r, out_r = jax.jit(agent.replay)(params, start, inputs, NOISE_VAR)
     for a, b in zip(jax.tree.leaves((last_u, out_u)), jax.tree.leaves((last_r, out_r)), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6 * float(jnp.abs(a).max(initial=0.0)) + 1e-7)
     grad_u = jax.jit(jax.grad(loss_of(agent.unroll, agent, inputs)))(params, start)
     grad_r = jax.jit(jax.grad(loss_of(agent.replay, agent, inputs)))(params, start)
     assert sum(float(jnp.abs(g).sum()) for g in jax.tree.leaves(grad_u)) > 0
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(grad_u), jax.tree.leaves(grad_r), strict=True):
         # float32 sums in another order: an absolute tolerance at the leaf's own scale
-        scale = float(jnp.abs(a).max())
+        scale = float(jnp.abs(a).max(initial=0.0))
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5 * scale + 1e-7, err_msg=jax.tree_util.keystr(path))
 
 

@@ -19,6 +19,7 @@ def make_imputer(config) -> Imputer:
             min_std=config.min_std,
             belief_features=config.belief_features,
             share_first_layer=config.share_first_layer,
+            predict_covariance=config.predict_covariance,
         )
     if config.method == "ppo":
         return ORACLE

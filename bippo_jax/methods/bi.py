@@ -6,7 +6,11 @@ Per step (paper Eqs. b̃_t, b_t and Algorithm 1), in normalized coordinates:
     b_t  = kalman_update(b̃_t, x_t, w_t, Σε)
     π(b_t) = π(μ_t, Σ_t)
 
-and its loss term is the model's local approximation (paper L̂^model_ψ'):
+(``predict_covariance="model"``, the paper: the belief's own Σ_{t−1} is not carried
+forward; ``"linearized"`` adds it through the Jacobian of the mean, as an extended Kalman
+filter does: Σ̃_t = J Σ_{t−1} Jᵀ + f^Σ, J = ∂f^μ/∂μ at μ_{t−1}, so that a run of missing
+steps widens the belief instead of leaving it at the one-step noise), and its loss term is
+the model's local approximation (paper L̂^model_ψ'):
 
     −log N(H x_t | H f^μ(μ'_{t−1}, a_{t−1}), H (f^Σ(μ'_{t−1}, a_{t−1}) + Σε) Hᵀ),
 
@@ -28,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bippo_jax import normalization
-from bippo_jax.belief import Belief, filter_step
+from bippo_jax.belief import Belief, filter_step, symmetrize
 from bippo_jax.methods.base import Imputation, StepInput
 from bippo_jax.networks import InitialBelief, Torso, TransitionHead
 
@@ -57,6 +61,7 @@ class BeliefImputer:
     min_std: float = 1e-3
     belief_features: str = "diag"
     share_first_layer: bool = True
+    predict_covariance: str = "model"  # "model" (the paper) or "linearized" (EKF), see the module doc
     name: str = "bi"
     observes_clean: bool = False
     trains_through_state: bool = False  # the state is carried under a stop-gradient (or has no parameters)
@@ -90,10 +95,17 @@ class BeliefImputer:
             first_layer = lambda s: torso.apply(params["torso"], s)  # noqa: E731
 
         def predict(belief, action):
-            # The paper's linearization: b̃_{t+1} = T(· | E[s_t], a_t); Σ_t is not propagated.
-            mean = belief.mean
-            next_mean, chol = transition.apply(params["transition"], first_layer(mean), mean, action)
-            return Belief(next_mean, chol @ chol.T)
+            def transition_fn(mean):
+                next_mean, chol = transition.apply(params["transition"], first_layer(mean), mean, action)
+                return next_mean, (next_mean, chol)
+
+            if self.predict_covariance == "model":
+                # The paper: b̃_{t+1} = T(· | E[s_t], a_t); Σ_t is not propagated.
+                _, (next_mean, chol) = transition_fn(belief.mean)
+                return Belief(next_mean, chol @ chol.T)
+            # An extended Kalman filter's predict: Σ̃ = J Σ Jᵀ + f^Σ, J = ∂f^μ/∂μ at μ_t.
+            jacobian, (next_mean, chol) = jax.jacfwd(transition_fn, has_aux=True)(belief.mean)
+            return Belief(next_mean, symmetrize(jacobian @ belief.cov @ jacobian.T + chol @ chol.T))
 
         init_mean, init_chol = initial_module.apply(params["initial"])
         initial = Belief(init_mean, init_chol @ init_chol.T)
