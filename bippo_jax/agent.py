@@ -94,8 +94,8 @@ class Agent:
 
         which gives the same outputs, with the same gradient, as ``unroll`` (tested), but turns
         the sequential backward pass into one batched one. The final state comes back as a
-        value only (under the stop-gradient), as the update never differentiates it. An LSTM (``dr``, ``adr``) trains
-        through its state (truncated BPTT), so it is unrolled as is.
+        value only (under the stop-gradient), as the update never differentiates it. An LSTM
+        (``dr``, ``adr``) trains through its state (truncated BPTT), so it is unrolled as is.
         """
         if self.imputer.trains_through_state:
             return self.unroll(params, state, inputs, noise_var)
@@ -110,9 +110,8 @@ class Agent:
         """(state after the last step, the states entering steps 0 … T−1 stacked [T, ...]):
         the imputer alone, scanned over a time-major sequence; nothing to scan for a
         stateless method."""
-        if not jax.tree.leaves(state):
-            length = jax.tree.leaves(inputs)[0].shape[0]
-            return state, jax.tree.map(lambda x: jnp.broadcast_to(x, (length,) + x.shape), state)
+        if not jax.tree.leaves(state):  # () has nothing to stack: it serves every step as is
+            return state, state
 
         def first_layer(s):
             return self.actor_critic.apply(params["actor_critic"], s, method=ActorCritic.first_layer)

@@ -53,16 +53,20 @@ def _run(overrides: tuple):
     return state, jax.tree.map(np.asarray, metrics)
 
 
+def assert_same_training(run_a, run_b):
+    """Two runs' losses per update and final parameters agree (float32 reordering only)."""
+    (state_a, metrics_a), (state_b, metrics_b) = run_a, run_b
+    for name in LOSSES:
+        np.testing.assert_allclose(metrics_a[name], metrics_b[name], rtol=2e-4, atol=1e-6, err_msg=name)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6), state_a.params, state_b.params)
+
+
 @pytest.mark.parametrize("epochs", [1, 2])
 def test_recomputed_advantages(epochs):
     base_state, base = run(update_epochs=epochs)
     state, fresh = run(update_epochs=epochs, recompute_advantages=True)
     if epochs == 1:
-        for name in LOSSES:
-            np.testing.assert_allclose(fresh[name], base[name], rtol=2e-4, atol=1e-6, err_msg=name)
-        jax.tree.map(
-            lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6), state.params, base_state.params
-        )
+        assert_same_training((state, fresh), (base_state, base))
     else:
         # The first update's first epoch is shared; its second sees new targets.
         assert not np.allclose(fresh["value_loss"][0], base["value_loss"][0], rtol=1e-3)
@@ -76,11 +80,7 @@ def test_refilter_per_epoch(minibatches):
     for name in LOSSES:
         assert np.all(np.isfinite(per_epoch[name])), name
     if minibatches == 1:
-        for name in LOSSES:
-            np.testing.assert_allclose(per_epoch[name], base[name], rtol=2e-4, atol=1e-6, err_msg=name)
-        jax.tree.map(
-            lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6), state.params, base_state.params
-        )
+        assert_same_training((state, per_epoch), (base_state, base))
     else:
         assert not np.allclose(per_epoch["model_nll"], base["model_nll"], rtol=1e-6, atol=0)
         np.testing.assert_allclose(per_epoch["model_nll"][0], base["model_nll"][0], rtol=0.05)

@@ -35,7 +35,7 @@ class BayesianImputer:
     num_imputations: int = 5
     name: str = "bmi"
     observes_clean: bool = False
-    trains_through_state: bool = False  # the state is carried under a stop-gradient (or has no parameters)
+    trains_through_state: bool = False  # no state
 
     def init(self, key, obs_dim, action_dim):
         # N(0, I) at the start: the normalizer's own guess, as BI-PPO's initial belief.

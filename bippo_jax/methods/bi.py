@@ -64,7 +64,7 @@ class BeliefImputer:
     predict_covariance: str = "model"  # "model" (the paper) or "linearized" (EKF), see the module doc
     name: str = "bi"
     observes_clean: bool = False
-    trains_through_state: bool = False  # the state is carried under a stop-gradient (or has no parameters)
+    trains_through_state: bool = False  # its belief enters each step under a stop-gradient
 
     def _modules(self, obs_dim: int):
         return (

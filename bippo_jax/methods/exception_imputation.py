@@ -31,7 +31,7 @@ class ExceptionImputer:
     hidden: int = 64
     name: str = "ei"
     observes_clean: bool = False
-    trains_through_state: bool = False  # the state is carried under a stop-gradient (or has no parameters)
+    trains_through_state: bool = False  # its imputation enters each step under a stop-gradient
 
     def init(self, key, obs_dim, action_dim):
         predictor = StatePredictor(obs_dim, self.hidden)

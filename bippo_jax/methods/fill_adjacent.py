@@ -23,7 +23,7 @@ from bippo_jax.methods.base import Imputation, StepInput
 class FillAdjacentImputer:
     name: str = "fa"
     observes_clean: bool = False
-    trains_through_state: bool = False  # the state is carried under a stop-gradient (or has no parameters)
+    trains_through_state: bool = False  # its state holds observed values, no parameters
 
     def init(self, key, obs_dim, action_dim):
         return {}
