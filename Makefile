@@ -8,6 +8,11 @@ BIN := $(VENV)/bin
 export JAX_COMPILATION_CACHE_DIR ?= $(HOME)/.cache/bippo_jax/jax
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS ?= 1
 ARGS ?=
+# The suite is bound by single-threaded XLA compiles: two worker processes keep both of a
+# 2-core machine's cores busy (924 s -> 685 s cold). Each test file stays in one worker, so
+# its module fixtures (one compiled program each) are built once. Each worker peaks near
+# 5 GiB; raise this only with the memory for it.
+TEST_WORKERS ?= 2
 
 .PHONY: train test lint install clean
 
@@ -27,7 +32,7 @@ lint: $(BIN)/.installed
 	$(BIN)/ruff format --check .
 
 test: $(BIN)/.installed lint
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

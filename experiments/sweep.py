@@ -15,9 +15,13 @@ runs the clean setting only. The paper's protocol is the default: evaluate every
 Run layout (``--layout gpu``, the default): the ``paper`` preset's PPO (γ 0.99, λ 0.95,
 clip 0.2, lr 3e-4, reward normalization, gradient clipping 0.5 (per part of J), shared first layer, 2×64
 networks, 1000-step episodes) at a sample layout that keeps a vmapped grid busy on one GPU:
-128 envs × 64 steps = 8,192 steps per update (the paper's Baselines used 2,048), 8
+256 envs × 32 steps = 8,192 steps per update (the paper's Baselines used 2,048), 8
 minibatches of 64 sequences of 16 steps, 4 epochs (the paper: 10); an evaluation of 16
-episodes every 10 updates (81,920 steps; the paper saved a model every 2,048 steps).
+episodes every 20 updates (163,840 steps; the paper saved a model every 2,048 steps).
+The layout is set by the sequential steps a run takes, which bound its wall time on a GPU
+(below): 256 envs × 32 steps instead of 128 × 64 halve the rollout's sequential steps for
+the same batch, and evaluating every 20 updates instead of 10 halves the evaluation's
+(up to 1,000 sequential steps each).
 
 Each (task, method) is a worker process (``experiments.workers``): all compile at once
 (CPU work) and then share the GPU. On an H200 (2026-12-15) these programs were bound by
@@ -64,12 +68,12 @@ LAYOUTS = {
     "gpu": dict(
         preset="paper",
         total_steps=2_000_000,
-        num_envs=128,
-        unroll_length=64,
+        num_envs=256,
+        unroll_length=32,
         seq_len=16,
         num_minibatches=8,
         update_epochs=4,
-        eval_every=10,
+        eval_every=20,
         num_eval_envs=16,
     ),
     # The CPU check: the same program at toy sizes (learns nothing; shows that it runs).

@@ -14,3 +14,24 @@ import os
 _FAST_COMPILE = "--xla_backend_optimization_level=0"
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{_FAST_COMPILE} {os.environ.get('XLA_FLAGS', '')}".strip()
+
+# Under ``make test``'s worker processes (pytest-xdist, whole files per worker) a long file
+# collected last would run alone at the end. These files each compile several programs
+# (30–180 s cold on 2 cores), so they go first; the rest, quick, fill in behind them.
+SLOWEST_FIRST = (
+    "test_train.py",
+    "test_evaluate.py",
+    "test_advantages.py",
+    "test_checkpoint.py",
+    "test_baselines_train.py",
+    "test_throughput.py",
+    "test_data_parallel.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    def rank(item):
+        name = item.path.name
+        return SLOWEST_FIRST.index(name) if name in SLOWEST_FIRST else len(SLOWEST_FIRST)
+
+    items.sort(key=rank)  # stable: the order inside a file is kept

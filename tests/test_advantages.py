@@ -28,27 +28,29 @@ LOSSES = ("policy_objective", "value_loss", "model_nll", "approx_kl", "grad_norm
 
 
 def run(**overrides):
-    """(final state, metrics) of a 3-update BI run; runs with equal settings are shared."""
-    return _run(tuple(sorted(overrides.items())))
+    """(final state, metrics) of a 3-update BI run; runs of equal configs are shared (each
+    costs a compile), however their overrides are spelled."""
+    return _run(
+        make_config(
+            dict(
+                env="inverted_pendulum",
+                backend="spring",
+                method="bi",
+                mechanism="mar",
+                eta=0.3,
+                total_steps=3 * 16 * 32,
+                num_envs=16,
+                unroll_length=32,
+                seq_len=8,
+                num_minibatches=4,
+            )
+            | overrides
+        )
+    )
 
 
 @functools.cache
-def _run(overrides: tuple):
-    config = make_config(
-        dict(
-            env="inverted_pendulum",
-            backend="spring",
-            method="bi",
-            mechanism="mar",
-            eta=0.3,
-            total_steps=3 * 16 * 32,
-            num_envs=16,
-            unroll_length=32,
-            seq_len=8,
-            num_minibatches=4,
-        )
-        | dict(overrides)
-    )
+def _run(config):
     state, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(3))
     return state, jax.tree.map(np.asarray, metrics)
 

@@ -29,6 +29,7 @@ from bippo_jax.train import make_train
 
 ARGS = dict(
     method="bi",
+    backend="spring",  # run folders and resumes, not the physics: the cheapest env step to compile
     num_envs=4,
     unroll_length=8,
     seq_len=8,

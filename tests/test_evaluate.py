@@ -30,6 +30,7 @@ def config():
     return make_config(
         dict(
             method="bi",
+            backend="spring",  # the protocol's logic, not the physics: the cheapest env step to compile
             mechanism="mar",
             num_envs=4,
             unroll_length=8,
