@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from benchmarks.measure import parse_method
 from bippo_jax.agent import Agent
 from bippo_jax.config import make_config
 from bippo_jax.methods import StepInput
@@ -38,10 +39,9 @@ def sequence(seed=0) -> StepInput:
 
 
 def make(spec: str) -> Agent:
-    """``method`` or ``method:key=value``."""
-    method, _, setting = spec.partition(":")
-    extra = dict([setting.split("=")]) if setting else {}
-    return make_agent(make_config({"method": method, "lstm_size": 8, "num_imputations": 3} | extra), D, A)
+    """``method`` or ``method:key=value``, the benchmark's method specs."""
+    method, overrides = parse_method(spec)
+    return make_agent(make_config({"method": method, "lstm_size": 8, "num_imputations": 3} | overrides), D, A)
 
 
 def perturbed(params, seed=3):
