@@ -16,6 +16,17 @@ Joseph form, Σ = (I − F) Σ̃ (I − F)ᵀ + F Σε Fᵀ, which equals Σ̃ �
 positive semi-definite in float32. A relative jitter of ~10 ulp of the observed block's
 scale is added to the observed diagonal only, so missing dimensions stay exactly untouched.
 
+With a diagonal Σε = diag(σ²) the same update can be made one component at a time
+(``form="sequential"``, ``condition_sequential``): for i = 1..D, if w_i = 1,
+
+    s_i = Σ_ii + σ_i²,   μ ← μ + Σ_{:,i} (x_i − μ_i) / s_i,   Σ ← Σ − Σ_{:,i} Σ_{i,:} / s_i,
+    log p += log N(x_i | μ_i, s_i),
+
+with μ, Σ the running belief. Observations whose noises are independent can be absorbed
+in any order, so this equals the joint update, and by the chain rule the summed scalar
+log densities equal the joint one. It needs no Cholesky factor and no triangular solve:
+D rank-one updates, each an outer product (the same O(D³) work in a chain of D steps).
+
 Every function works on one belief and one observation; ``lax.scan`` lifts the filter over
 time and ``vmap`` over environments. The filter knows nothing of networks: the predict
 step is a function passed in.
@@ -80,6 +91,57 @@ def condition(mean, cov, obs, mask, noise_cov):
     return new_mean, new_cov, _log_density(chol, innovation, m)
 
 
+KALMAN_FORMS = ("joint", "sequential")
+
+
+def condition_sequential(mean, cov, obs, mask, noise_var):
+    """``condition`` for Σε = diag(noise_var), one observed component at a time.
+
+    Returns the same (μ, Σ, log N(H x | H μ̃, H (Σ̃ + Σε) Hᵀ)) as ``condition(mean, cov,
+    obs, mask, jnp.diag(noise_var))`` (see the module doc), from D scalar updates under
+    ``lax.scan``: no Cholesky factor, no triangular solve, no matrix inverse. Each s_i is
+    floored at the joint form's jitter (~10 ulp of the observed block's scale), which only
+    a degenerate s_i (no noise, a component already determined by earlier ones) reaches; a
+    missing component changes nothing (its step is multiplied by w_i = 0 and its s_i
+    replaced by 1, so neither value nor gradient can see it).
+    """
+    m = mask.astype(cov.dtype)
+    system_diag = m * (jnp.diagonal(cov) + noise_var)
+    scale = jnp.sum(system_diag) / jnp.maximum(jnp.sum(m), 1.0)
+    floor = 10.0 * jnp.finfo(cov.dtype).eps * scale + jnp.sqrt(jnp.finfo(cov.dtype).tiny)
+
+    def absorb(carry, component):
+        mean, cov, log_lik = carry
+        index, x, var, w = component
+        column = jax.lax.dynamic_index_in_dim(cov, index, axis=1, keepdims=False)
+        variance = jax.lax.dynamic_index_in_dim(column, index, keepdims=False)
+        # Σ_ii can round to 0 or below once correlated components were absorbed.
+        s = jnp.where(w > 0, jnp.maximum(variance + var, floor), 1.0)
+        residual = w * (x - jax.lax.dynamic_index_in_dim(mean, index, keepdims=False))
+        # c cᵀ with c = Σ_{:,i} √(w/s) is symmetric to the last bit, unlike k Σ_{i,:};
+        # w ∈ {0, 1}, so √(w/s) = w/√s, whose gradient stays finite at w = 0.
+        scaled = column * (w * jax.lax.rsqrt(s))
+        mean = mean + column * (w * residual / s)
+        cov = cov - scaled[:, None] * scaled[None, :]
+        log_lik = log_lik - 0.5 * w * (residual * residual / s + jnp.log(s) + jnp.log(2.0 * jnp.pi))
+        return (mean, cov, log_lik), None
+
+    components = (jnp.arange(mean.shape[-1]), obs, noise_var, m)
+    zero = jnp.zeros((), cov.dtype)
+    (new_mean, new_cov, log_lik), _ = jax.lax.scan(absorb, (mean, cov, zero), components)
+    return new_mean, new_cov, log_lik
+
+
+def condition_in_form(form: str, mean, cov, obs, mask, noise_cov):
+    """``condition`` (``form="joint"``) or ``condition_sequential`` (``"sequential"``,
+    which reads only the diagonal of ``noise_cov``: use it for independent noise)."""
+    if form == "joint":
+        return condition(mean, cov, obs, mask, noise_cov)
+    if form == "sequential":
+        return condition_sequential(mean, cov, obs, mask, jnp.diagonal(noise_cov))
+    raise ValueError(f"unknown Kalman update form {form!r}; allowed: {', '.join(KALMAN_FORMS)}")
+
+
 def kalman_update(
     mean: jax.Array, cov: jax.Array, obs: jax.Array, mask: jax.Array, noise_cov: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
@@ -118,17 +180,19 @@ def filter_step(
     prev_action: jax.Array,
     is_first: jax.Array,
     noise_cov: jax.Array,
+    form: str = "joint",
 ) -> tuple[Belief, Belief, jax.Array]:
     """One filter step: predict b̃_t from b_{t−1}, score x_t, update to b_t.
 
     b̃_t = predict_fn(b_{t−1}, a_{t−1}) — for BI-PPO N(f^μ(μ_{t−1}, a_{t−1}),
     f^Σ(μ_{t−1}, a_{t−1})); for a linear-Gaussian system N(A μ + B a, A Σ Aᵀ + Q) —
     or the initial belief b̃_1 at an episode's first step (``is_first``). Returns (b_t, b̃_t, log p(H x_t | b̃_t, Σε)).
+    ``form`` picks the update's formulation (``KALMAN_FORMS``; ``sequential`` needs a diagonal Σε).
     """
     predicted = predict_fn(previous, prev_action)
     prior = jax.tree.map(lambda a, b: jnp.where(is_first, a, b), initial, predicted)
     # kalman_update and masked_log_likelihood(x, w, μ̃, Σ̃ + Σε) share S: factor it once.
-    new_mean, new_cov, log_lik = condition(prior.mean, prior.cov, obs, mask, noise_cov)
+    new_mean, new_cov, log_lik = condition_in_form(form, prior.mean, prior.cov, obs, mask, noise_cov)
     return Belief(new_mean, new_cov), prior, log_lik
 
 
@@ -141,6 +205,7 @@ def filter_sequence(
     prev_actions: jax.Array,
     is_first: jax.Array,
     noise_cov: jax.Array,
+    form: str = "joint",
 ) -> tuple[Belief, tuple[Belief, Belief, jax.Array]]:
     """Runs ``filter_step`` over a sequence with ``lax.scan``.
 
@@ -152,7 +217,7 @@ def filter_sequence(
 
     def step(belief, inputs):
         x, w, a, first = inputs
-        posterior, prior, log_lik = filter_step(predict_fn, initial, belief, x, w, a, first, noise_cov)
+        posterior, prior, log_lik = filter_step(predict_fn, initial, belief, x, w, a, first, noise_cov, form)
         return posterior, (posterior, prior, log_lik)
 
     return jax.lax.scan(step, start, (obs, mask, prev_actions, is_first))

@@ -35,6 +35,7 @@ POLICIES = ("gaussian", "tanh_gaussian")  # bippo_jax.policy.POLICIES (config im
 ACTIVATIONS = ("tanh", "swish")  # bippo_jax.networks.ACTIVATIONS
 REFILTER = ("minibatch", "epoch")
 PREDICT_COVARIANCE = ("model", "linearized")
+KALMAN_UPDATE = ("joint", "sequential")  # bippo_jax.belief.KALMAN_FORMS (config imports no JAX)
 
 
 class ConfigError(ValueError):
@@ -67,6 +68,10 @@ class Config:
         (the paper: the belief's own Σ_t is not carried forward), or ``linearized``,
         Σ̃_{t+1} = J Σ_t Jᵀ + f^Σ(μ_t, a_t) with J = ∂f^μ/∂μ at μ_t (an extended Kalman
         filter's predict; costs D forward-mode passes of the transition network per step).
+      kalman_update: how BI's belief update is computed, with the same result: ``joint``
+        (one Cholesky factor of the observed block of Σ̃ + Σε, the paper's matrix form) or
+        ``sequential`` (the observed components absorbed one at a time, D scalar updates:
+        no factorization or triangular solve; exact because Σε is diagonal).
       min_std: floor on the diagonal of the transition network's Cholesky factor G,
         in normalized units, so that f^Σ stays positive definite.
       num_imputations: K, the imputations BMI draws per step (actions averaged).
@@ -142,6 +147,7 @@ class Config:
     method: str = "bi"
     belief_features: str = "diag"
     predict_covariance: str = "model"
+    kalman_update: str = "joint"
     min_std: float = 1e-3
     num_imputations: int = 5
     lstm_size: int = 64
@@ -401,6 +407,7 @@ def validate(config: Config) -> None:
     _choice("activation", c.activation, ACTIVATIONS)
     _choice("refilter", c.refilter, REFILTER)
     _choice("predict_covariance", c.predict_covariance, PREDICT_COVARIANCE)
+    _choice("kalman_update", c.kalman_update, KALMAN_UPDATE)
     _choice("backend", c.backend, BACKENDS)
     if c.env == "swimmer" and c.resolved_backend == "mjx":
         raise ConfigError("backend='mjx' has no swimmer in Brax; use backend=generalized")

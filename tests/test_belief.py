@@ -13,7 +13,16 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from bippo_jax.belief import Belief, filter_sequence, kalman_update, masked_log_likelihood
+from bippo_jax import config
+from bippo_jax.belief import (
+    KALMAN_FORMS,
+    Belief,
+    condition,
+    condition_sequential,
+    filter_sequence,
+    kalman_update,
+    masked_log_likelihood,
+)
 
 D = 5
 
@@ -142,6 +151,70 @@ def test_no_nan_with_large_scale_differences_float32():
     assert np.min(np.linalg.eigvalsh(np.asarray(new_cov, np.float64))) > -1e-6
 
 
+# ---- the sequential form: D scalar updates, Σε diagonal ----------------------------------
+
+
+def test_config_lists_the_filter_forms():
+    assert config.KALMAN_UPDATE == KALMAN_FORMS
+
+
+@pytest.mark.parametrize("mask_name", list(MASKS))
+@pytest.mark.parametrize("trial", range(3))
+def test_sequential_update_matches_textbook_float64(mask_name, trial):
+    rng = np.random.default_rng(100 * trial + len(mask_name))
+    mean, cov, obs, mask, noise_cov = random_case(rng, MASKS[mask_name])
+    want_mean, want_cov = textbook_update(mean, cov, obs, mask, noise_cov)
+    want_ll = textbook_log_likelihood(obs, mask, mean, cov + noise_cov)
+    with jax.enable_x64(True):
+        got_mean, got_cov, got_ll = condition_sequential(*map(jnp.asarray, (mean, cov, obs, mask, np.diag(noise_cov))))
+        assert got_mean.dtype == jnp.float64
+    np.testing.assert_allclose(got_mean, want_mean, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(got_cov, want_cov, rtol=1e-9, atol=1e-10)
+    np.testing.assert_array_equal(np.asarray(got_cov), np.asarray(got_cov).T)
+    np.testing.assert_allclose(float(got_ll), want_ll, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("mask_name", list(MASKS))
+def test_sequential_update_has_the_joint_forms_gradients(mask_name):
+    """Through Σ̃ = G Gᵀ (as BI builds it) and μ̃, a loss on (μ, Σ, log p) has the same gradient."""
+    rng = np.random.default_rng(31 + len(mask_name))
+    mean, cov, obs, mask, noise_cov = random_case(rng, MASKS[mask_name])
+    chol = np.linalg.cholesky(cov)
+    weights = rng.normal(size=(D, D))
+
+    def loss(form):
+        def fn(mean, chol):
+            cov = chol @ chol.T
+            if form == "joint":
+                new_mean, new_cov, ll = condition(mean, cov, obs, mask, noise_cov)
+            else:
+                new_mean, new_cov, ll = condition_sequential(mean, cov, obs, mask, np.diag(noise_cov))
+            return ll + jnp.sum(new_mean**3) + jnp.sum(weights * new_cov)
+
+        return fn
+
+    with jax.enable_x64(True):
+        args = (jnp.asarray(mean), jnp.asarray(chol))
+        want = jax.grad(loss("joint"), argnums=(0, 1))(*args)
+        got = jax.grad(loss("sequential"), argnums=(0, 1))(*args)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-10)
+
+
+def test_sequential_update_float32_extremes_stay_finite():
+    """No noise on a collapsing block, all missing, large scale differences: finite values and gradients."""
+    scales = np.array([1e-3, 1e-2, 1.0, 10.0, 1e-3])
+    cov = jnp.asarray(np.diag(scales**2) + 1e-7, jnp.float32)
+    obs = jnp.ones(D, jnp.float32)
+    for mask in ([1, 1, 0, 1, 1], [1] * D, [0] * D):
+        mask = jnp.array(mask, bool)
+        new_mean, new_cov, ll = condition_sequential(jnp.zeros(D), cov, obs, mask, jnp.full(D, 1e-8))
+        assert np.all(np.isfinite(new_mean)) and np.all(np.isfinite(new_cov)) and np.isfinite(float(ll))
+        assert np.min(np.linalg.eigvalsh(np.asarray(new_cov, np.float64))) > -1e-6
+        grads = jax.grad(lambda c, m=mask: condition_sequential(jnp.zeros(D), c, obs, m, jnp.full(D, 1e-2))[2])(cov)
+        assert np.all(np.isfinite(grads))
+
+
 # ---- the probe system: a linear-Gaussian SSM where the Kalman filter is exact ----------
 
 
@@ -186,7 +259,8 @@ def textbook_filter(A, B, Q, R, m0, P0, xs, ws, acts, firsts):
     return np.array(means), np.array(covs), np.array(lls)
 
 
-def test_filter_sequence_equals_exact_kalman_filter_on_linear_gaussian_probe():
+@pytest.mark.parametrize("form", KALMAN_FORMS)
+def test_filter_sequence_equals_exact_kalman_filter_on_linear_gaussian_probe(form):
     rng = np.random.default_rng(2024)
     A, B, Q, R = linear_system(rng)
     m0, P0 = rng.normal(size=4), random_spd(rng, 4)
@@ -201,7 +275,7 @@ def test_filter_sequence_equals_exact_kalman_filter_on_linear_gaussian_probe():
 
         initial = Belief(jnp.asarray(m0), jnp.asarray(P0))
         start = Belief(jnp.zeros(4), jnp.eye(4))
-        run = jax.jit(lambda *a: filter_sequence(predict, initial, start, *a))
+        run = jax.jit(lambda *a: filter_sequence(predict, initial, start, *a, form=form))
         _, (posteriors, _priors, lls) = run(
             jnp.asarray(xs), jnp.asarray(ws), jnp.asarray(acts), jnp.asarray(firsts), jnp.asarray(R)
         )

@@ -187,3 +187,37 @@ def test_bi_linearized_predict_carries_the_belief_covariance_through_the_jacobia
     expected = jacobian @ np.asarray(previous.cov) @ jacobian.T + np.asarray(noise_only)
     np.testing.assert_allclose(prior(linearized, previous).cov, expected, rtol=2e-3, atol=2e-4)
     assert np.all(np.diagonal(prior(linearized, previous).cov) > np.diagonal(noise_only))
+
+
+def test_bi_sequential_kalman_update_gives_the_joint_step_and_gradients():
+    """kalman_update=sequential changes how BI's update is computed, not what: the step's belief,
+    loss and the loss's gradient in every parameter agree with the joint form's (float64, so
+    that the comparison is of the algebra, not of float32 rounding)."""
+    rng = np.random.default_rng(8)
+    joint = make_agent(make_config({"method": "bi"}), D, A)
+    sequential = make_agent(make_config({"method": "bi", "kalman_update": "sequential"}), D, A)
+    with jax.enable_x64(True):
+        params = joint.init(jax.random.PRNGKey(3))
+        params = jax.tree.map(
+            lambda x: (x + 0.3 * jax.random.normal(jax.random.PRNGKey(6), x.shape)).astype(jnp.float64), params
+        )
+        noise_var = jnp.full((D,), 0.05, jnp.float64)
+        root = rng.normal(size=(D, D)) * 0.5
+        previous = Belief(jnp.asarray(rng.normal(size=D)), jnp.asarray(root @ root.T))
+        seen = step_input(rng.normal(size=D), [1, 0, 1, 1], False, prev_action=jnp.asarray([0.3, -0.7]))
+        seen = seen._replace(obs=seen.obs.astype(jnp.float64))
+
+        def run(agent, params):
+            state, out = agent.step(params, previous, seen, noise_var)
+            return out.imputation.loss, state
+
+        (loss_j, state_j), grad_j = jax.value_and_grad(lambda p: run(joint, p), has_aux=True)(params)
+        (loss_s, state_s), grad_s = jax.value_and_grad(lambda p: run(sequential, p), has_aux=True)(params)
+    assert loss_s.dtype == jnp.float64
+    np.testing.assert_allclose(loss_s, loss_j, rtol=1e-10)
+    np.testing.assert_allclose(state_s.mean, state_j.mean, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(state_s.cov, state_j.cov, rtol=1e-9, atol=1e-12)
+    leaves_j, leaves_s = jax.tree.leaves(grad_j), jax.tree.leaves(grad_s)
+    assert any(float(jnp.max(jnp.abs(g))) > 1e-3 for g in leaves_j)  # the loss reaches the parameters
+    for g_s, g_j in zip(leaves_s, leaves_j, strict=True):
+        np.testing.assert_allclose(g_s, g_j, rtol=1e-8, atol=1e-11)

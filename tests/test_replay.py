@@ -22,7 +22,18 @@ from bippo_jax.train import make_agent
 
 D, A, T = 5, 2, 7
 NOISE_VAR = jnp.full((D,), 0.05)
-METHODS = ["ppo", "zero", "fa", "ei", "bi", "bi:predict_covariance=linearized", "bmi", "dr", "adr"]
+METHODS = [
+    "ppo",
+    "zero",
+    "fa",
+    "ei",
+    "bi",
+    "bi:predict_covariance=linearized",
+    "bi:kalman_update=sequential",
+    "bmi",
+    "dr",
+    "adr",
+]
 
 
 def sequence(seed=0) -> StepInput:

@@ -20,6 +20,7 @@ def make_imputer(config) -> Imputer:
             belief_features=config.belief_features,
             share_first_layer=config.share_first_layer,
             predict_covariance=config.predict_covariance,
+            kalman_update=config.kalman_update,
         )
     if config.method == "ppo":
         return ORACLE

@@ -62,6 +62,7 @@ class BeliefImputer:
     belief_features: str = "diag"
     share_first_layer: bool = True
     predict_covariance: str = "model"  # "model" (the paper) or "linearized" (EKF), see the module doc
+    kalman_update: str = "joint"  # belief.KALMAN_FORMS: one Cholesky of the observed block, or D scalar updates
     name: str = "bi"
     observes_clean: bool = False
     trains_through_state: bool = False  # its belief enters each step under a stop-gradient
@@ -111,7 +112,8 @@ class BeliefImputer:
         initial = Belief(init_mean, init_chol @ init_chol.T)
         previous = jax.lax.stop_gradient(state)
         posterior, _prior, log_lik = filter_step(
-            predict, initial, previous, inp.obs, inp.mask, inp.prev_action, inp.is_first, jnp.diag(noise_var)
+            predict, initial, previous, inp.obs, inp.mask, inp.prev_action, inp.is_first, jnp.diag(noise_var),
+            self.kalman_update,
         )
         shown = jax.lax.stop_gradient(posterior)
         imputation = Imputation(
