@@ -112,7 +112,14 @@ class BeliefImputer:
         initial = Belief(init_mean, init_chol @ init_chol.T)
         previous = jax.lax.stop_gradient(state)
         posterior, _prior, log_lik = filter_step(
-            predict, initial, previous, inp.obs, inp.mask, inp.prev_action, inp.is_first, jnp.diag(noise_var),
+            predict,
+            initial,
+            previous,
+            inp.obs,
+            inp.mask,
+            inp.prev_action,
+            inp.is_first,
+            jnp.diag(noise_var),
             self.kalman_update,
         )
         shown = jax.lax.stop_gradient(posterior)
