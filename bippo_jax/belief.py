@@ -94,7 +94,7 @@ def condition(mean, cov, obs, mask, noise_cov):
 KALMAN_FORMS = ("joint", "sequential")
 
 
-def condition_sequential(mean, cov, obs, mask, noise_var):
+def condition_sequential(mean, cov, obs, mask, noise_var, unroll: int | bool = 1):
     """``condition`` for Σε = diag(noise_var), one observed component at a time.
 
     Returns the same (μ, Σ, log N(H x | H μ̃, H (Σ̃ + Σε) Hᵀ)) as ``condition(mean, cov,
@@ -103,7 +103,8 @@ def condition_sequential(mean, cov, obs, mask, noise_var):
     floored at the joint form's jitter (~10 ulp of the observed block's scale), which only
     a degenerate s_i (no noise, a component already determined by earlier ones) reaches; a
     missing component changes nothing (its step is multiplied by w_i = 0 and its s_i
-    replaced by 1, so neither value nor gradient can see it).
+    replaced by 1, so neither value nor gradient can see it). ``unroll`` is the scan's over
+    the D components (``True``: a straight-line program, no loop).
     """
     m = mask.astype(cov.dtype)
     system_diag = m * (jnp.diagonal(cov) + noise_var)
@@ -128,7 +129,7 @@ def condition_sequential(mean, cov, obs, mask, noise_var):
 
     components = (jnp.arange(mean.shape[-1]), obs, noise_var, m)
     zero = jnp.zeros((), cov.dtype)
-    (new_mean, new_cov, log_lik), _ = jax.lax.scan(absorb, (mean, cov, zero), components)
+    (new_mean, new_cov, log_lik), _ = jax.lax.scan(absorb, (mean, cov, zero), components, unroll=unroll)
     return new_mean, new_cov, log_lik
 
 
