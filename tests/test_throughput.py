@@ -60,3 +60,11 @@ def test_bi_reports_its_filter_share(result):
     (bi,) = [r for r in result["rows"] if r["name"] == "bi"]
     assert 0 < bi["filter_share"] and math.isfinite(bi["filter_share"])
     assert bi["filter_share_ref"] == "ppo" and bi["filter_share_vs_ref"] < 1
+
+
+def test_compile_probe_names_a_bad_override_before_compiling():
+    from benchmarks import compile_probe
+    from bippo_jax.config import ConfigError
+
+    with pytest.raises(ConfigError, match="kalman_update='qr' is unknown"):
+        compile_probe.main(["--tiny", "--methods", "zero,bi:kalman_update=qr"])
