@@ -43,6 +43,7 @@ def main(argv=None) -> None:
     jax.config.update("jax_compilation_cache_dir", cache_dir)
 
     flags = os.environ.get("XLA_FLAGS", "")
+    meta = report.metadata({"methods": methods, "env": env, "num_envs": num_envs, "xla_flags": flags})
     rows = []
     for method in methods:
         row = measure.measure_trainer(sizes, method, env, num_envs)
@@ -53,10 +54,9 @@ def main(argv=None) -> None:
             f"{row['steps_per_s']:,.0f} steps/s",
             flush=True,
         )
-    if args.out:
-        meta = report.metadata({"methods": methods, "env": env, "num_envs": num_envs, "xla_flags": flags})
-        with open(args.out, "w") as f:
-            json.dump({**meta, "rows": rows}, f, indent=2)
+        if args.out:  # after every row, so that a call cut short keeps what it measured
+            with open(args.out, "w") as f:
+                json.dump({**meta, "rows": rows}, f, indent=2)
 
 
 if __name__ == "__main__":
