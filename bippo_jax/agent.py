@@ -99,8 +99,10 @@ class Agent:
         """
         if self.imputer.trains_through_state:
             return self.unroll(params, state, inputs, noise_var)
-        last, states_before = self.states_before(jax.lax.stop_gradient(params), state, inputs, noise_var)
-        return last, self.parallel_steps(params, states_before, inputs, noise_var)
+        with jax.named_scope("refilter_scan"):
+            last, states_before = self.states_before(jax.lax.stop_gradient(params), state, inputs, noise_var)
+        with jax.named_scope("replay_steps"):
+            return last, self.parallel_steps(params, states_before, inputs, noise_var)
 
     def parallel_steps(self, params, states_before, inputs: StepInput, noise_var: jax.Array) -> AgentOutput:
         """``step`` at every time step at once, given the state entering each ([T, ...])."""

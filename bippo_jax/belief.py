@@ -80,6 +80,11 @@ def condition(mean, cov, obs, mask, noise_cov):
 
     Returns (μ, Σ, log N(H x | H μ̃, H (Σ̃ + Σε) Hᵀ)), sharing one Cholesky factor of S.
     """
+    with jax.named_scope("kalman_update"):  # names the ops for profiles (benchmarks/profile_trainer.py)
+        return _condition(mean, cov, obs, mask, noise_cov)
+
+
+def _condition(mean, cov, obs, mask, noise_cov):
     system, m = _observed_system(cov + noise_cov, mask)
     chol = jnp.linalg.cholesky(system)
     innovation = m * (obs - mean)
@@ -129,7 +134,8 @@ def condition_sequential(mean, cov, obs, mask, noise_var, unroll: int | bool = 1
 
     components = (jnp.arange(mean.shape[-1]), obs, noise_var, m)
     zero = jnp.zeros((), cov.dtype)
-    (new_mean, new_cov, log_lik), _ = jax.lax.scan(absorb, (mean, cov, zero), components, unroll=unroll)
+    with jax.named_scope("kalman_update"):
+        (new_mean, new_cov, log_lik), _ = jax.lax.scan(absorb, (mean, cov, zero), components, unroll=unroll)
     return new_mean, new_cov, log_lik
 
 

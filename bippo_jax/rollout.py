@@ -144,7 +144,8 @@ def env_step(
     else:
         action, log_prob = dist.sample_and_log_prob(seed=k_action)
     env_action = policy.env_action(agent.actor_critic.policy, action)
-    env_state = env.step(carry.env_state, env_action)
+    with jax.named_scope("env_step"):
+        env_state = env.step(carry.env_state, env_action)
 
     done = env_state.done.astype(bool)
     truncation = env_state.info["truncation"].astype(jnp.float32)
@@ -182,6 +183,7 @@ def env_step(
     return new_carry, (transition, stats)
 
 
+@jax.named_scope("rollout")
 def rollout(
     env,
     agent: Agent,

@@ -132,6 +132,7 @@ def _to_sequences(x: jax.Array) -> jax.Array:
     return x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])
 
 
+@jax.named_scope("minibatch_loss")
 def minibatch_loss(agent: Agent, config: Config, params, batch: Batch, noise_var: jax.Array, key: jax.Array):
     """J's two parts on one minibatch of sequences: (terms [2], metrics) with terms =
     (−L^policy + λv L^value − c_H H, −λp L̂^model), J = their sum. ``key`` draws the

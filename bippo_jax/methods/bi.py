@@ -95,6 +95,7 @@ class BeliefImputer:
         if not self.share_first_layer:
             first_layer = lambda s: torso.apply(params["torso"], s)  # noqa: E731
 
+        @jax.named_scope("transition")
         def predict(belief, action):
             def transition_fn(mean):
                 next_mean, chol = transition.apply(params["transition"], first_layer(mean), mean, action)

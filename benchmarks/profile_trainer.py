@@ -1,0 +1,189 @@
+"""Where one trainer call's device time goes, by the library's named scopes.
+
+    python -m benchmarks.profile_trainer --method bi --out DIR        # GPU sizes (Ant, 4096 envs)
+    python -m benchmarks.profile_trainer --method bi --tiny --out DIR # the CPU's sizes
+
+The trainer is built as the benchmark's trainer rows are (``measure.trainer_config``),
+compiled ahead of time (compile_s), called once to warm up (run_s, steps/s), then once
+more under ``jax.profiler.trace``. The device's events in the resulting Perfetto trace are
+attributed to the scopes the library names its work with (``jax.named_scope``): the
+rollout's ``env_step``, BI's ``transition`` and ``kalman_update``, and the update's
+``minibatch_loss`` with the replay's forward ``refilter_scan`` and batched
+``replay_steps``; ``[bwd]`` marks the gradient's transposed ops. An event's scope is read
+from the ``op_name`` metadata of its HLO instruction in the compiled program's text (or
+the trace's own ``tf_op`` where it has one).
+
+Prints the share of device time per scope path and the top kernels, and writes
+``profile_summary.json`` (plus the trace itself, ``perfetto_trace.json.gz``, when under
+``--max-trace-mb``) into ``--out``. Device time is the sum of event durations on the
+device's compute streams, so concurrent kernels count twice; the wall time of the call is
+printed next to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import atexit
+import collections
+import glob
+import gzip
+import json
+import os
+import re
+import shutil
+import tempfile
+import time
+
+import jax
+
+from benchmarks import measure, report
+from bippo_jax.train import make_train
+
+# The library's scopes, outermost first (bippo_jax: rollout.py, train.py, agent.py, belief.py, methods/bi.py).
+SCOPES = ("rollout", "minibatch_loss", "refilter_scan", "replay_steps", "env_step", "transition", "kalman_update")
+_SCOPE_RE = {s: re.compile(rf"(?<![A-Za-z0-9_]){s}(?![A-Za-z0-9_])") for s in SCOPES}
+_INSTRUCTION_RE = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?op_name=\"([^\"]*)\"")
+
+
+def scope_path(op_name: str | None) -> str:
+    """'minibatch_loss/replay_steps/kalman_update [bwd]' from an op_name; 'other' if none."""
+    if not op_name:
+        return "unattributed"
+    found = [s for s in SCOPES if _SCOPE_RE[s].search(op_name)]
+    path = "/".join(found) or "other"
+    return path + (" [bwd]" if "transpose(" in op_name else "")
+
+
+def op_names(hlo_text: str) -> dict[str, str]:
+    """HLO instruction name -> its op_name metadata, over every computation of the module."""
+    names = {}
+    for line in hlo_text.splitlines():
+        match = _INSTRUCTION_RE.match(line)
+        if match:
+            names.setdefault(match.group(1), match.group(2))
+    return names
+
+
+def device_events(trace: dict | list) -> tuple[list[dict], dict[tuple, str]]:
+    """The complete ('X') events of device processes, and every (pid, tid)'s thread name."""
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    process, thread = {}, {}
+    for e in events:
+        if e.get("ph") == "M" and e.get("name") == "process_name":
+            process[e["pid"]] = e["args"]["name"]
+        if e.get("ph") == "M" and e.get("name") == "thread_name":
+            thread[(e["pid"], e.get("tid"))] = e["args"]["name"]
+    device_pids = {pid for pid, name in process.items() if "/device:" in name or "GPU" in name or "TPU" in name}
+    if not device_pids:  # the CPU backend: its XLA client threads run the program
+        device_pids = {pid for pid, name in process.items() if "/host:CPU" in name}
+    out = [e for e in events if e.get("ph") == "X" and e.get("pid") in device_pids]
+    return out, thread
+
+
+def summarize(events: list[dict], thread: dict[tuple, str], names: dict[str, str]) -> dict:
+    # A device process lists kernels per stream and, in summary lines ("XLA Ops", "XLA
+    # Modules", "Steps"), the same time again: keep the finest lines, the streams, when present.
+    by_thread = collections.Counter(thread.get((e["pid"], e.get("tid")), "?") for e in events)
+    streams = [t for t in by_thread if t.lower().startswith("stream")]
+    summaries = ("XLA Modules", "Steps", "python")  # "python": the CPU backend's host thread
+    keep = set(streams) if streams else {t for t in by_thread if t not in summaries}
+    scopes: collections.Counter = collections.Counter()
+    kernels: collections.Counter = collections.Counter()
+    kernel_scope = {}
+    for e in events:
+        if thread.get((e["pid"], e.get("tid")), "?") not in keep:
+            continue
+        args = e.get("args") or {}
+        hlo_op = str(args.get("hlo_op") or e.get("name", ""))
+        op_name = args.get("tf_op") or names.get(hlo_op) or names.get(e.get("name", ""))
+        path = scope_path(op_name)
+        duration = float(e.get("dur", 0.0))
+        scopes[path] += duration
+        kernels[e.get("name", "?")] += duration
+        kernel_scope.setdefault(e.get("name", "?"), path)
+    total = sum(scopes.values()) or 1.0
+    return {
+        "threads": dict(by_thread),
+        "threads_counted": sorted(keep),
+        "device_us": total,
+        "scopes": [{"scope": s, "us": us, "share": us / total} for s, us in scopes.most_common()],
+        "kernels": [
+            {"kernel": k, "us": us, "share": us / total, "scope": kernel_scope[k]} for k, us in kernels.most_common(40)
+        ],
+    }
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--method", default="bi", help="a method, may carry overrides (bi:key=value)")
+    parser.add_argument("--env", default=None)
+    parser.add_argument("--num-envs", type=int, default=None)
+    parser.add_argument("--tiny", action="store_true", help="the CPU sizes")
+    parser.add_argument("--out", required=True, help="folder for profile_summary.json and the trace")
+    parser.add_argument("--max-trace-mb", type=float, default=40.0)
+    args = parser.parse_args(argv)
+    sizes = measure.TINY_SIZES if args.tiny else measure.GPU_SIZES
+    env, num_envs = args.env or sizes.env, args.num_envs or sizes.num_envs
+    config = measure.trainer_config(sizes, args.method, env, num_envs)  # bad keys fail before compiling
+    os.makedirs(args.out, exist_ok=True)
+
+    cache_dir = tempfile.mkdtemp(prefix="profile-jax-cache-")
+    atexit.register(shutil.rmtree, cache_dir, ignore_errors=True)
+    jax.config.update("jax_compilation_cache_dir", cache_dir)
+
+    train_fn = make_train(config)
+    key = jax.random.PRNGKey(config.seed)
+    start = time.perf_counter()
+    compiled = jax.jit(train_fn).lower(key).compile()
+    compile_s = time.perf_counter() - start
+    names = op_names(compiled.as_text())
+    start = time.perf_counter()
+    jax.block_until_ready(compiled(key))
+    run_s = time.perf_counter() - start
+    steps = config.num_updates * config.steps_per_update
+
+    trace_dir = tempfile.mkdtemp(prefix="profile-trace-")
+    atexit.register(shutil.rmtree, trace_dir, ignore_errors=True)
+    start = time.perf_counter()
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        jax.block_until_ready(compiled(key))
+    traced_s = time.perf_counter() - start
+    path = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)[0]
+    with gzip.open(path) as f:
+        trace = json.load(f)
+    events, thread = device_events(trace)
+    summary = summarize(events, thread, names)
+    if os.path.getsize(path) <= args.max_trace_mb * 2**20:
+        shutil.copy(path, os.path.join(args.out, "perfetto_trace.json.gz"))
+
+    meta = report.metadata(
+        {"method": args.method, "env": env, "num_envs": num_envs, "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    )
+    result = {
+        **meta,
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "traced_run_s": traced_s,
+        "env_steps": steps,
+        "steps_per_s": steps / run_s,
+        "hlo_instructions_named": len(names),
+        **summary,
+    }
+    with open(os.path.join(args.out, "profile_summary.json"), "w") as f:
+        json.dump(result, f, indent=2)
+
+    print(
+        f"{args.method} on {env}, {num_envs} envs, {meta['device_kind']}: compile {compile_s:.1f} s, "
+        f"{steps / run_s:,.0f} steps/s (call {run_s:.3f} s; traced {traced_s:.3f} s)"
+    )
+    print(f"device time {summary['device_us'] / 1e6:.3f} s over threads {', '.join(summary['threads_counted'])}")
+    print("| scope | device s | share |\n|---|---|---|")
+    for row in summary["scopes"][:20]:
+        print(f"| {row['scope']} | {row['us'] / 1e6:.4f} | {row['share']:.1%} |")
+    print("| kernel | scope | device s | share |\n|---|---|---|---|")
+    for row in summary["kernels"][:15]:
+        print(f"| {row['kernel'][:60]} | {row['scope']} | {row['us'] / 1e6:.4f} | {row['share']:.1%} |")
+
+
+if __name__ == "__main__":
+    main()
