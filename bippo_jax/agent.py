@@ -55,11 +55,17 @@ class Agent:
 
     def step(self, params, state, inp: StepInput, noise_var: jax.Array) -> tuple[Any, AgentOutput]:
         """Imputer update, then π and V on its output (one environment, one step)."""
+        state, imputation = self.imputer.step(params["imputer"], state, inp, noise_var, self._first_layer(params))
+        return state, self._heads(params, imputation)
 
+    def _first_layer(self, params):
         def first_layer(s):
             return self.actor_critic.apply(params["actor_critic"], s, method=ActorCritic.first_layer)
 
-        state, imputation = self.imputer.step(params["imputer"], state, inp, noise_var, first_layer)
+        return first_layer
+
+    def _heads(self, params, imputation: Imputation) -> AgentOutput:
+        """π and V on the imputer's output."""
 
         def actor_critic(s):
             return self.actor_critic.apply(params["actor_critic"], s, imputation.extra)
@@ -69,7 +75,7 @@ class Agent:
         else:  # K imputations (BMI): act on the average of the K action means (and values)
             locs, log_stds, values = jax.vmap(actor_critic)(imputation.state)
             loc, log_std, value = locs.mean(0), log_stds.mean(0), values.mean(0)
-        return state, AgentOutput(loc, log_std, value, imputation)
+        return AgentOutput(loc, log_std, value, imputation)
 
     def unroll(self, params, state, inputs: StepInput, noise_var: jax.Array) -> tuple[Any, AgentOutput]:
         """``step`` over a time-major sequence (inputs [T, ...]) with ``lax.scan``."""
@@ -93,16 +99,30 @@ class Agent:
           2. every step t = step(params, s_{t−1}, x_t) then runs at once, ``vmap``ped over T,
 
         which gives the same outputs, with the same gradient, as ``unroll`` (tested), but turns
-        the sequential backward pass into one batched one. The final state comes back as a
-        value only (under the stop-gradient), as the update never differentiates it. An LSTM
-        (``dr``, ``adr``) trains through its state (truncated BPTT), so it is unrolled as is.
+        the sequential backward pass into one batched one. An imputer with a ``replay_step``
+        (BI-PPO) is given, in step 2, the state each step leaves as well, from step 1: the
+        same values, which it shows the policy under a stop-gradient anyway, so it only
+        recomputes what has a gradient (BI: the prior and the model loss, not the Kalman
+        update). The final state comes back as a value only (under the stop-gradient), as the
+        update never differentiates it. An LSTM (``dr``, ``adr``) trains through its state
+        (truncated BPTT), so it is unrolled as is.
         """
         if self.imputer.trains_through_state:
             return self.unroll(params, state, inputs, noise_var)
         with jax.named_scope("refilter_scan"):
             last, states_before = self.states_before(jax.lax.stop_gradient(params), state, inputs, noise_var)
         with jax.named_scope("replay_steps"):
-            return last, self.parallel_steps(params, states_before, inputs, noise_var)
+            if not hasattr(self.imputer, "replay_step"):
+                return last, self.parallel_steps(params, states_before, inputs, noise_var)
+            states_after = jax.tree.map(lambda b, x: jnp.concatenate([b[1:], x[None]]), states_before, last)
+
+            def replay_step(before, after, inp):
+                imputation = self.imputer.replay_step(
+                    params["imputer"], before, after, inp, noise_var, self._first_layer(params)
+                )
+                return self._heads(params, imputation)
+
+            return last, jax.vmap(replay_step)(states_before, states_after, inputs)
 
     def parallel_steps(self, params, states_before, inputs: StepInput, noise_var: jax.Array) -> AgentOutput:
         """``step`` at every time step at once, given the state entering each ([T, ...])."""
@@ -114,9 +134,7 @@ class Agent:
         stateless method."""
         if not jax.tree.leaves(state):  # () has nothing to stack: it serves every step as is
             return state, state
-
-        def first_layer(s):
-            return self.actor_critic.apply(params["actor_critic"], s, method=ActorCritic.first_layer)
+        first_layer = self._first_layer(params)
 
         def body(carry, inp):
             new, _ = self.imputer.step(params["imputer"], carry, inp, noise_var, first_layer)

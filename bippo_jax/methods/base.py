@@ -66,5 +66,10 @@ class Imputer(Protocol):
         """One step. ``noise_var`` [D] is Σε's diagonal in normalized units;
         ``first_layer`` is the actor-critic's shared first layer (for methods that share it)."""
 
+    # Optional: ``replay_step(params, state, new_state, inp, noise_var, first_layer) ->
+    # Imputation``, the step's output when the state it leaves is already known from a
+    # forward pass with the same parameter values (``Agent.replay``); BI-PPO's skips its
+    # Kalman update there. Without it the replay calls ``step``.
+
     def renormalize(self, state: Any, old: NormStats, new: NormStats) -> Any:
         """Maps a carried state from the old normalizer's coordinates to the new one's."""

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bippo_jax import normalization
-from bippo_jax.belief import Belief, filter_step, symmetrize
+from bippo_jax.belief import Belief, condition_sequential, filter_step, masked_log_likelihood, symmetrize
 from bippo_jax.methods.base import Imputation, StepInput
 from bippo_jax.networks import InitialBelief, Torso, TransitionHead
 
@@ -89,8 +89,8 @@ class BeliefImputer:
     def initial_state(self, params, obs_dim, action_dim):
         return Belief(mean=jnp.zeros((obs_dim,)), cov=jnp.eye(obs_dim))
 
-    def step(self, params, state: Belief, inp: StepInput, noise_var, first_layer):
-        obs_dim = inp.obs.shape[-1]
+    def _predict_fn(self, params, obs_dim, first_layer):
+        """(b_{t−1}, a_{t−1}) ↦ b̃_t, and the learned initial belief b̃_1."""
         transition, initial_module, torso = self._modules(obs_dim)
         if not self.share_first_layer:
             first_layer = lambda s: torso.apply(params["torso"], s)  # noqa: E731
@@ -110,12 +110,23 @@ class BeliefImputer:
             return Belief(next_mean, symmetrize(jacobian @ belief.cov @ jacobian.T + chol @ chol.T))
 
         init_mean, init_chol = initial_module.apply(params["initial"])
-        initial = Belief(init_mean, init_chol @ init_chol.T)
-        previous = jax.lax.stop_gradient(state)
+        return predict, Belief(init_mean, init_chol @ init_chol.T)
+
+    def _imputation(self, posterior: Belief, log_lik) -> Imputation:
+        shown = jax.lax.stop_gradient(posterior)
+        return Imputation(
+            state=shown.mean,
+            extra=uncertainty_features(self.belief_features, shown.cov),
+            imputed=shown.mean,
+            loss=-log_lik,
+        )
+
+    def step(self, params, state: Belief, inp: StepInput, noise_var, first_layer):
+        predict, initial = self._predict_fn(params, inp.obs.shape[-1], first_layer)
         posterior, _prior, log_lik = filter_step(
             predict,
             initial,
-            previous,
+            jax.lax.stop_gradient(state),
             inp.obs,
             inp.mask,
             inp.prev_action,
@@ -123,14 +134,24 @@ class BeliefImputer:
             jnp.diag(noise_var),
             self.kalman_update,
         )
-        shown = jax.lax.stop_gradient(posterior)
-        imputation = Imputation(
-            state=shown.mean,
-            extra=uncertainty_features(self.belief_features, shown.cov),
-            imputed=shown.mean,
-            loss=-log_lik,
-        )
-        return posterior, imputation
+        return posterior, self._imputation(posterior, log_lik)
+
+    def replay_step(self, params, state: Belief, posterior: Belief, inp: StepInput, noise_var, first_layer):
+        """``step``'s imputation when its posterior b_t is already known, computed with the
+        same parameter values (``Agent.replay``'s forward pass). The policy sees b_t under a
+        stop-gradient, so only the loss needs b̃_t, with gradients:
+        −log N(H x_t | H μ̃_t, H (Σ̃_t + Σε) Hᵀ): one Cholesky factor and one triangular solve
+        of a vector, without the gain's D right-hand sides or the Joseph form's products.
+        """
+        predict, initial = self._predict_fn(params, inp.obs.shape[-1], first_layer)
+        predicted = predict(jax.lax.stop_gradient(state), inp.prev_action)
+        prior = jax.tree.map(lambda a, b: jnp.where(inp.is_first, a, b), initial, predicted)
+        if self.kalman_update == "sequential":
+            _, _, log_lik = condition_sequential(prior.mean, prior.cov, inp.obs, inp.mask, noise_var)
+        else:
+            with jax.named_scope("kalman_update"):
+                log_lik = masked_log_likelihood(inp.obs, inp.mask, prior.mean, prior.cov + jnp.diag(noise_var))
+        return self._imputation(posterior, log_lik)
 
     def renormalize(self, state: Belief, old, new):
         """z' = (m_old + s_old z − m_new) / s_new and Σ' = r Σ rᵀ with r = s_old / s_new."""
