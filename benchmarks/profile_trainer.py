@@ -80,22 +80,45 @@ def device_events(trace: dict | list) -> tuple[list[dict], dict[tuple, str]]:
     return out, thread
 
 
+def _lookup(names: dict[str, str], event: dict) -> str | None:
+    args = event.get("args") or {}
+    if args.get("tf_op"):
+        return args["tf_op"]
+    for candidate in (args.get("hlo_op"), event.get("name", "")):
+        if not candidate:
+            continue
+        candidate = str(candidate)
+        # GPU kernels of fusions are named after the HLO instruction with '_' for '.'.
+        for name in (candidate, re.sub(r"_(\d+)$", r".\1", candidate)):
+            if name in names:
+                return names[name]
+    return None
+
+
 def summarize(events: list[dict], thread: dict[tuple, str], names: dict[str, str]) -> dict:
-    # A device process lists kernels per stream and, in summary lines ("XLA Ops", "XLA
-    # Modules", "Steps"), the same time again: keep the finest lines, the streams, when present.
+    """Device time per scope path and per kernel, over the finest lines of the trace.
+
+    A GPU process lists kernels per stream ("Stream #N...") and, in summary lines ("XLA
+    Ops", "XLA Modules", "Steps"), the same time again: the "XLA Ops" line (HLO ops, named
+    as in the HLO text) is used when present, else the streams, else every line but the
+    summaries (the CPU backend).
+    """
     by_thread = collections.Counter(thread.get((e["pid"], e.get("tid")), "?") for e in events)
-    streams = [t for t in by_thread if t.lower().startswith("stream")]
-    summaries = ("XLA Modules", "Steps", "python")  # "python": the CPU backend's host thread
-    keep = set(streams) if streams else {t for t in by_thread if t not in summaries}
+    if "XLA Ops" in by_thread:
+        keep = {"XLA Ops"}
+    elif any(t.lower().startswith("stream") for t in by_thread):
+        keep = {t for t in by_thread if t.lower().startswith("stream")}
+    else:
+        keep = {t for t in by_thread if t not in ("XLA Modules", "Steps", "python")}
     scopes: collections.Counter = collections.Counter()
     kernels: collections.Counter = collections.Counter()
     kernel_scope = {}
+    attributed = 0
     for e in events:
         if thread.get((e["pid"], e.get("tid")), "?") not in keep:
             continue
-        args = e.get("args") or {}
-        hlo_op = str(args.get("hlo_op") or e.get("name", ""))
-        op_name = args.get("tf_op") or names.get(hlo_op) or names.get(e.get("name", ""))
+        op_name = _lookup(names, e)
+        attributed += op_name is not None
         path = scope_path(op_name)
         duration = float(e.get("dur", 0.0))
         scopes[path] += duration
@@ -105,6 +128,7 @@ def summarize(events: list[dict], thread: dict[tuple, str], names: dict[str, str
     return {
         "threads": dict(by_thread),
         "threads_counted": sorted(keep),
+        "events_attributed": attributed,
         "device_us": total,
         "scopes": [{"scope": s, "us": us, "share": us / total} for s, us in scopes.most_common()],
         "kernels": [
@@ -176,7 +200,10 @@ def main(argv=None) -> None:
         f"{args.method} on {env}, {num_envs} envs, {meta['device_kind']}: compile {compile_s:.1f} s, "
         f"{steps / run_s:,.0f} steps/s (call {run_s:.3f} s; traced {traced_s:.3f} s)"
     )
-    print(f"device time {summary['device_us'] / 1e6:.3f} s over threads {', '.join(summary['threads_counted'])}")
+    print(
+        f"device time {summary['device_us'] / 1e6:.3f} s over {', '.join(summary['threads_counted'])}; "
+        f"events per line: {summary['threads']}"
+    )
     print("| scope | device s | share |\n|---|---|---|")
     for row in summary["scopes"][:20]:
         print(f"| {row['scope']} | {row['us'] / 1e6:.4f} | {row['share']:.1%} |")
