@@ -81,9 +81,17 @@ def device_events(trace: dict | list) -> tuple[list[dict], dict[tuple, str]]:
 
 
 def _lookup(names: dict[str, str], event: dict) -> str | None:
+    """The event's op_name: the trace's own (``args.name``; ``tf_op`` is only "XlaModule:"
+    under jax 0.11.2 on the H100), else the HLO text's for its ``hlo_op`` or kernel name.
+    Kernels replayed inside a CUDA graph carry neither: their hlo_op is the graph's
+    ``command_buffer_N`` (profile with ``XLA_FLAGS=--xla_gpu_enable_command_buffer=`` to
+    name them, at some cost in speed)."""
     args = event.get("args") or {}
-    if args.get("tf_op"):
-        return args["tf_op"]
+    for key in ("name", "tf_op"):
+        if "/" in str(args.get(key, "")):
+            return str(args[key])
+    if str(args.get("hlo_op", "")).startswith("command_buffer"):
+        return None
     for candidate in (args.get("hlo_op"), event.get("name", "")):
         if not candidate:
             continue
@@ -119,7 +127,8 @@ def summarize(events: list[dict], thread: dict[tuple, str], names: dict[str, str
             continue
         op_name = _lookup(names, e)
         attributed += op_name is not None
-        path = scope_path(op_name)
+        in_graph = str((e.get("args") or {}).get("hlo_op", "")).startswith("command_buffer")
+        path = "CUDA graphs (unnamed)" if op_name is None and in_graph else scope_path(op_name)
         duration = float(e.get("dur", 0.0))
         scopes[path] += duration
         kernels[e.get("name", "?")] += duration
