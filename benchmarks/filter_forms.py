@@ -10,12 +10,13 @@ compiled programs on random well-posed inputs (Σ̃ = G Gᵀ + 0.01 I, Σε = 0.
 - ``gradient``: the gradient of Σ log p + Σ μ² + Σ Σ with respect to G and μ̃, as the
   model loss sees it.
 
-Forms: ``joint`` (one Cholesky factor of the observed block, ``belief.condition``),
-``sequential`` (D scalar updates under a rolled ``lax.scan``) and ``sequential_unrolled``
-(the same, unrolled into straight-line code). Times are the median of 20 calls after a
-warm-up, in microseconds per call; compile seconds are kept too. Every form's outputs are
-compared with the joint form's (max abs difference, float32) so that a fast wrong form
-shows up in the same table.
+Forms (``kalman_update``): ``whitened`` (``belief.condition``: one Cholesky factor of the
+observed block and one triangular solve), ``joseph`` (``belief.condition_joseph``: the
+explicit gain and the Joseph form), ``sequential`` (D scalar updates under a rolled
+``lax.scan``) and ``sequential_unrolled`` (the same, unrolled into straight-line code).
+Times are the median of 20 calls after a warm-up, in microseconds per call; compile
+seconds are kept too. Every form's outputs are compared with the first form's (max abs
+difference, float32) so that a fast wrong form shows up in the same table.
 """
 
 from __future__ import annotations
@@ -28,10 +29,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bippo_jax.belief import condition, condition_sequential
+from bippo_jax.belief import condition, condition_joseph, condition_sequential
 
 FORMS = {
-    "joint": lambda mean, cov, obs, mask, var: condition(mean, cov, obs, mask, jnp.diag(var)),
+    "whitened": lambda mean, cov, obs, mask, var: condition(mean, cov, obs, mask, jnp.diag(var)),
+    "joseph": lambda mean, cov, obs, mask, var: condition_joseph(mean, cov, obs, mask, jnp.diag(var)),
     "sequential": lambda mean, cov, obs, mask, var: condition_sequential(mean, cov, obs, mask, var),
     "sequential_unrolled": lambda mean, cov, obs, mask, var: condition_sequential(
         mean, cov, obs, mask, var, unroll=True
@@ -87,7 +89,7 @@ def measure(dim: int, batches: list[int], forms: list[str]) -> list[dict]:
                 compiled = program.lower(*args).compile()
                 compile_s = time.perf_counter() - start
                 out = compiled(*args)
-                if kind == "forward" and form == "joint":
+                if kind == "forward" and reference is None:
                     reference = out
                 diff = None
                 if kind == "forward" and reference is not None:
@@ -101,12 +103,12 @@ def measure(dim: int, batches: list[int], forms: list[str]) -> list[dict]:
                         "dim": dim,
                         "us_per_call": seconds * 1e6,
                         "compile_s": compile_s,
-                        "max_abs_diff_to_joint": diff,
+                        "max_abs_diff_to_first_form": diff,
                     }
                 )
                 print(
                     f"{form:20s} {kind:8s} B={batch:6d} D={dim}: {seconds * 1e6:10.1f} us  compile {compile_s:5.1f} s"
-                    + ("" if diff is None else f"  |Δ| vs joint {diff:.2e}"),
+                    + ("" if diff is None else f"  |Δ| vs first {diff:.2e}"),
                     flush=True,
                 )
     return rows

@@ -11,10 +11,19 @@ M = diag(w) the dense equivalent keeps every shape at D:
     S = M (Σ̃ + Σε) M + (I − M)      (block-diagonal: the observed block, and I elsewhere)
     [H (Σ̃ + Σε) Hᵀ]⁻¹  ↔  M S⁻¹ M,   so  F = Σ̃ M S⁻¹ M.
 
-S is solved through its Cholesky factor (never ``inv``); the covariance is formed in
-Joseph form, Σ = (I − F) Σ̃ (I − F)ᵀ + F Σε Fᵀ, which equals Σ̃ − F Σ̃ and stays symmetric
-positive semi-definite in float32. A relative jitter of ~10 ulp of the observed block's
-scale is added to the observed diagonal only, so missing dimensions stay exactly untouched.
+S is solved through its Cholesky factor L (never ``inv``). By default (``form="whitened"``,
+``condition``) one triangular solve with D + 1 right-hand sides gives W = L⁻¹ M Σ̃ and
+z = L⁻¹ M (x − μ̃); since S⁻¹ = L⁻ᵀ L⁻¹,
+
+    μ = μ̃ + Wᵀ z,   Σ = Σ̃ − Wᵀ W   (= Σ̃ − F Σ̃),   log p = −½ (zᵀ z + log det S + n log 2π),
+
+one factorization, one solve and one D×D product a step. ``form="joseph"``
+(``condition_joseph``) forms F explicitly and the covariance in Joseph form,
+Σ = (I − F) Σ̃ (I − F)ᵀ + F Σε Fᵀ, which is first-order insensitive to errors in F, at the
+price of two more solves and three more products. A relative jitter of ~10 ulp of the
+observed block's scale is added to the observed diagonal only, so missing dimensions stay
+exactly untouched (in the whitened form it enters Σ as that much extra noise; in the
+Joseph form only F).
 
 With a diagonal Σε = diag(σ²) the same update can be made one component at a time
 (``form="sequential"``, ``condition_sequential``): for i = 1..D, if w_i = 1,
@@ -23,7 +32,7 @@ With a diagonal Σε = diag(σ²) the same update can be made one component at a
     log p += log N(x_i | μ_i, s_i),
 
 with μ, Σ the running belief. Observations whose noises are independent can be absorbed
-in any order, so this equals the joint update, and by the chain rule the summed scalar
+in any order, so this equals the matrix update, and by the chain rule the summed scalar
 log densities equal the joint one. It needs no Cholesky factor and no triangular solve:
 D rank-one updates, each an outer product (the same O(D³) work in a chain of D steps).
 
@@ -70,7 +79,11 @@ def _observed_system(cov: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Ar
 
 def _log_density(chol: jax.Array, residual: jax.Array, m: jax.Array) -> jax.Array:
     """−½ (rᵀ S⁻¹ r + log det S + n log 2π) over the observed block, S = L Lᵀ."""
-    whitened = solve_triangular(chol, residual, lower=True)
+    return _log_density_whitened(chol, solve_triangular(chol, residual, lower=True), m)
+
+
+def _log_density_whitened(chol: jax.Array, whitened: jax.Array, m: jax.Array) -> jax.Array:
+    """``_log_density`` given z = L⁻¹ r: −½ (zᵀ z + log det S + n log 2π)."""
     log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)) * m)
     return -0.5 * (whitened @ whitened + log_det + jnp.sum(m) * jnp.log(2.0 * jnp.pi))
 
@@ -88,15 +101,33 @@ def _condition(mean, cov, obs, mask, noise_cov):
     system, m = _observed_system(cov + noise_cov, mask)
     chol = jnp.linalg.cholesky(system)
     innovation = m * (obs - mean)
-    # F = Σ̃ M S⁻¹ M; S⁻¹ M Σ̃ is one Cholesky solve with D right-hand sides.
-    gain = (m[:, None] * cho_solve((chol, True), m[:, None] * cov)).T
-    new_mean = mean + gain @ innovation
-    residual = jnp.eye(mean.shape[-1], dtype=cov.dtype) - gain
-    new_cov = symmetrize(residual @ cov @ residual.T + gain @ noise_cov @ gain.T)
-    return new_mean, new_cov, _log_density(chol, innovation, m)
+    # One triangular solve gives W = L⁻¹ M Σ̃ and z = L⁻¹ M (x − μ̃) together; then
+    # F (x − μ̃) = Wᵀ z and F Σ̃ = Σ̃ M L⁻ᵀ L⁻¹ M Σ̃ = Wᵀ W.
+    solved = solve_triangular(chol, jnp.concatenate([m[:, None] * cov, innovation[:, None]], axis=1), lower=True)
+    whitened_cov, whitened = solved[:, :-1], solved[:, -1]
+    new_mean = mean + whitened_cov.T @ whitened
+    new_cov = symmetrize(cov - whitened_cov.T @ whitened_cov)
+    return new_mean, new_cov, _log_density_whitened(chol, whitened, m)
 
 
-KALMAN_FORMS = ("joint", "sequential")
+def condition_joseph(mean, cov, obs, mask, noise_cov):
+    """``condition`` with the gain formed explicitly and the covariance in Joseph form,
+    Σ = (I − F) Σ̃ (I − F)ᵀ + F Σε Fᵀ: first-order insensitive to errors in F (here the
+    jitter's), at the cost of a Cholesky solve with D right-hand sides, another triangular
+    solve for the likelihood and four D×D products. ``kalman_update=joseph``."""
+    with jax.named_scope("kalman_update"):
+        system, m = _observed_system(cov + noise_cov, mask)
+        chol = jnp.linalg.cholesky(system)
+        innovation = m * (obs - mean)
+        # F = Σ̃ M S⁻¹ M; S⁻¹ M Σ̃ is one Cholesky solve with D right-hand sides.
+        gain = (m[:, None] * cho_solve((chol, True), m[:, None] * cov)).T
+        new_mean = mean + gain @ innovation
+        residual = jnp.eye(mean.shape[-1], dtype=cov.dtype) - gain
+        new_cov = symmetrize(residual @ cov @ residual.T + gain @ noise_cov @ gain.T)
+        return new_mean, new_cov, _log_density(chol, innovation, m)
+
+
+KALMAN_FORMS = ("whitened", "joseph", "sequential")
 
 
 def condition_sequential(mean, cov, obs, mask, noise_var, unroll: int | bool = 1):
@@ -105,7 +136,7 @@ def condition_sequential(mean, cov, obs, mask, noise_var, unroll: int | bool = 1
     Returns the same (μ, Σ, log N(H x | H μ̃, H (Σ̃ + Σε) Hᵀ)) as ``condition(mean, cov,
     obs, mask, jnp.diag(noise_var))`` (see the module doc), from D scalar updates under
     ``lax.scan``: no Cholesky factor, no triangular solve, no matrix inverse. Each s_i is
-    floored at the joint form's jitter (~10 ulp of the observed block's scale), which only
+    floored at the matrix forms' jitter (~10 ulp of the observed block's scale), which only
     a degenerate s_i (no noise, a component already determined by earlier ones) reaches; a
     missing component changes nothing (its step is multiplied by w_i = 0 and its s_i
     replaced by 1, so neither value nor gradient can see it). ``unroll`` is the scan's over
@@ -140,10 +171,13 @@ def condition_sequential(mean, cov, obs, mask, noise_var, unroll: int | bool = 1
 
 
 def condition_in_form(form: str, mean, cov, obs, mask, noise_cov):
-    """``condition`` (``form="joint"``) or ``condition_sequential`` (``"sequential"``,
-    which reads only the diagonal of ``noise_cov``: use it for independent noise)."""
-    if form == "joint":
+    """``condition`` (``form="whitened"``), ``condition_joseph`` (``"joseph"``) or
+    ``condition_sequential`` (``"sequential"``, which reads only the diagonal of
+    ``noise_cov``: use it for independent noise)."""
+    if form == "whitened":
         return condition(mean, cov, obs, mask, noise_cov)
+    if form == "joseph":
+        return condition_joseph(mean, cov, obs, mask, noise_cov)
     if form == "sequential":
         return condition_sequential(mean, cov, obs, mask, jnp.diagonal(noise_cov))
     raise ValueError(f"unknown Kalman update form {form!r}; allowed: {', '.join(KALMAN_FORMS)}")
@@ -187,7 +221,7 @@ def filter_step(
     prev_action: jax.Array,
     is_first: jax.Array,
     noise_cov: jax.Array,
-    form: str = "joint",
+    form: str = "whitened",
 ) -> tuple[Belief, Belief, jax.Array]:
     """One filter step: predict b̃_t from b_{t−1}, score x_t, update to b_t.
 
@@ -212,7 +246,7 @@ def filter_sequence(
     prev_actions: jax.Array,
     is_first: jax.Array,
     noise_cov: jax.Array,
-    form: str = "joint",
+    form: str = "whitened",
 ) -> tuple[Belief, tuple[Belief, Belief, jax.Array]]:
     """Runs ``filter_step`` over a sequence with ``lax.scan``.
 

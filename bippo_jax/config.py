@@ -35,7 +35,7 @@ POLICIES = ("gaussian", "tanh_gaussian")  # bippo_jax.policy.POLICIES (config im
 ACTIVATIONS = ("tanh", "swish")  # bippo_jax.networks.ACTIVATIONS
 REFILTER = ("minibatch", "epoch")
 PREDICT_COVARIANCE = ("model", "linearized")
-KALMAN_UPDATE = ("joint", "sequential")  # bippo_jax.belief.KALMAN_FORMS (config imports no JAX)
+KALMAN_UPDATE = ("whitened", "joseph", "sequential")  # bippo_jax.belief.KALMAN_FORMS (config imports no JAX)
 
 
 class ConfigError(ValueError):
@@ -68,10 +68,13 @@ class Config:
         (the paper: the belief's own Σ_t is not carried forward), or ``linearized``,
         Σ̃_{t+1} = J Σ_t Jᵀ + f^Σ(μ_t, a_t) with J = ∂f^μ/∂μ at μ_t (an extended Kalman
         filter's predict; costs D forward-mode passes of the transition network per step).
-      kalman_update: how BI's belief update is computed, with the same result: ``joint``
-        (one Cholesky factor of the observed block of Σ̃ + Σε, the paper's matrix form) or
-        ``sequential`` (the observed components absorbed one at a time, D scalar updates:
-        no factorization or triangular solve; exact because Σε is diagonal).
+      kalman_update: how BI's belief update is computed, with the same result in exact
+        arithmetic: ``whitened`` (one Cholesky factor L of the observed block of Σ̃ + Σε and
+        one triangular solve, W = L⁻¹ M Σ̃ and z = L⁻¹ M (x − μ̃): μ = μ̃ + Wᵀ z, Σ = Σ̃ − WᵀW),
+        ``joseph`` (the gain F formed by a Cholesky solve, Σ in Joseph form: less sensitive
+        to rounding in F, three solves and four D×D products a step) or ``sequential`` (the
+        observed components absorbed one at a time, D scalar updates: no factorization or
+        triangular solve; exact because Σε is diagonal).
       min_std: floor on the diagonal of the transition network's Cholesky factor G,
         in normalized units, so that f^Σ stays positive definite.
       num_imputations: K, the imputations BMI draws per step (actions averaged).
@@ -147,7 +150,7 @@ class Config:
     method: str = "bi"
     belief_features: str = "diag"
     predict_covariance: str = "model"
-    kalman_update: str = "joint"
+    kalman_update: str = "whitened"
     min_std: float = 1e-3
     num_imputations: int = 5
     lstm_size: int = 64

@@ -17,7 +17,7 @@ from bippo_jax import config
 from bippo_jax.belief import (
     KALMAN_FORMS,
     Belief,
-    condition,
+    condition_in_form,
     condition_sequential,
     filter_sequence,
     kalman_update,
@@ -86,6 +86,22 @@ def test_kalman_update_matches_textbook_float64(mask_name, trial):
     np.testing.assert_array_equal(np.asarray(got_cov), np.asarray(got_cov).T)
 
 
+@pytest.mark.parametrize("form", KALMAN_FORMS)
+@pytest.mark.parametrize("mask_name", list(MASKS))
+def test_every_form_matches_textbook_float64(form, mask_name):
+    """(μ, Σ, log p) of each formulation against the explicit-H filter and scipy's density."""
+    rng = np.random.default_rng(17 + len(mask_name))
+    mean, cov, obs, mask, noise_cov = random_case(rng, MASKS[mask_name])
+    want_mean, want_cov = textbook_update(mean, cov, obs, mask, noise_cov)
+    want_ll = textbook_log_likelihood(obs, mask, mean, cov + noise_cov)
+    with jax.enable_x64(True):
+        got_mean, got_cov, got_ll = condition_in_form(form, *map(jnp.asarray, (mean, cov, obs, mask, noise_cov)))
+    np.testing.assert_allclose(got_mean, want_mean, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(got_cov, want_cov, rtol=1e-9, atol=1e-10)
+    np.testing.assert_array_equal(np.asarray(got_cov), np.asarray(got_cov).T)
+    np.testing.assert_allclose(float(got_ll), want_ll, rtol=1e-10, atol=1e-10)
+
+
 @pytest.mark.parametrize("mask_name", list(MASKS))
 def test_masked_log_likelihood_matches_textbook_float64(mask_name):
     rng = np.random.default_rng(7 + len(mask_name))
@@ -110,37 +126,41 @@ def test_missing_dimensions_contribute_nothing():
     assert float(masked_log_likelihood(obs, np.zeros(D, bool), mean, cov)) == 0.0
 
 
+@pytest.mark.parametrize("form", KALMAN_FORMS)
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_limit_nothing_missing_no_noise_collapses_to_observation(dtype):
+def test_limit_nothing_missing_no_noise_collapses_to_observation(dtype, form):
     rng = np.random.default_rng(11)
     mean, cov, obs, mask, _ = random_case(rng, MASKS["none_missing"])
     with jax.enable_x64(dtype == jnp.float64):
         args = [jnp.asarray(a, dtype) for a in (mean, cov, obs)]
-        new_mean, new_cov = kalman_update(*args[:3], jnp.asarray(mask), jnp.zeros((D, D), dtype))
+        new_mean, new_cov, _ = condition_in_form(form, *args[:3], jnp.asarray(mask), jnp.zeros((D, D), dtype))
     tol = 1e-5 if dtype == jnp.float32 else 1e-12
     np.testing.assert_allclose(new_mean, obs, atol=tol)
     np.testing.assert_allclose(new_cov, np.zeros((D, D)), atol=tol)
 
 
+@pytest.mark.parametrize("form", KALMAN_FORMS)
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_limit_everything_missing_keeps_prior_exactly(dtype):
+def test_limit_everything_missing_keeps_prior_exactly(dtype, form):
     rng = np.random.default_rng(12)
     mean, cov, obs, _, noise_cov = random_case(rng, MASKS["all_missing"])
     obs = rng.normal(size=D)  # even non-zero values in missing slots are ignored
     with jax.enable_x64(dtype == jnp.float64):
         args = [jnp.asarray(a, dtype) for a in (mean, cov, obs)]
-        new_mean, new_cov = kalman_update(*args, jnp.zeros(D, bool), jnp.asarray(noise_cov, dtype))
+        new_mean, new_cov, _ = condition_in_form(form, *args, jnp.zeros(D, bool), jnp.asarray(noise_cov, dtype))
     np.testing.assert_array_equal(new_mean, np.asarray(args[0]))
     np.testing.assert_allclose(new_cov, np.asarray(args[1]), rtol=1e-6 if dtype == jnp.float32 else 1e-15)
 
 
-def test_no_nan_with_large_scale_differences_float32():
+@pytest.mark.parametrize("form", KALMAN_FORMS)
+def test_no_nan_with_large_scale_differences_float32(form):
     """Observed block with variances from 1e-6 to 1e2: still finite, symmetric, PSD."""
     scales = np.array([1e-3, 1e-2, 1.0, 10.0, 1e-3])
     cov = np.diag(scales**2)
     noise = np.diag(np.full(D, 1e-8))
     mean, obs = np.zeros(D), np.ones(D)
-    new_mean, new_cov = kalman_update(
+    new_mean, new_cov, _ = condition_in_form(
+        form,
         jnp.asarray(mean, jnp.float32),
         jnp.asarray(cov, jnp.float32),
         jnp.asarray(obs, jnp.float32),
@@ -158,25 +178,11 @@ def test_config_lists_the_filter_forms():
     assert config.KALMAN_UPDATE == KALMAN_FORMS
 
 
+@pytest.mark.parametrize("form", ["joseph", "sequential"])
 @pytest.mark.parametrize("mask_name", list(MASKS))
-@pytest.mark.parametrize("trial", range(3))
-def test_sequential_update_matches_textbook_float64(mask_name, trial):
-    rng = np.random.default_rng(100 * trial + len(mask_name))
-    mean, cov, obs, mask, noise_cov = random_case(rng, MASKS[mask_name])
-    want_mean, want_cov = textbook_update(mean, cov, obs, mask, noise_cov)
-    want_ll = textbook_log_likelihood(obs, mask, mean, cov + noise_cov)
-    with jax.enable_x64(True):
-        got_mean, got_cov, got_ll = condition_sequential(*map(jnp.asarray, (mean, cov, obs, mask, np.diag(noise_cov))))
-        assert got_mean.dtype == jnp.float64
-    np.testing.assert_allclose(got_mean, want_mean, rtol=1e-9, atol=1e-10)
-    np.testing.assert_allclose(got_cov, want_cov, rtol=1e-9, atol=1e-10)
-    np.testing.assert_array_equal(np.asarray(got_cov), np.asarray(got_cov).T)
-    np.testing.assert_allclose(float(got_ll), want_ll, rtol=1e-10, atol=1e-10)
-
-
-@pytest.mark.parametrize("mask_name", list(MASKS))
-def test_sequential_update_has_the_joint_forms_gradients(mask_name):
-    """Through Σ̃ = G Gᵀ (as BI builds it) and μ̃, a loss on (μ, Σ, log p) has the same gradient."""
+def test_every_form_has_the_same_gradients(form, mask_name):
+    """Through Σ̃ = G Gᵀ (as BI builds it) and μ̃, a loss on (μ, Σ, log p) has the default
+    (whitened) form's gradient."""
     rng = np.random.default_rng(31 + len(mask_name))
     mean, cov, obs, mask, noise_cov = random_case(rng, MASKS[mask_name])
     chol = np.linalg.cholesky(cov)
@@ -184,19 +190,15 @@ def test_sequential_update_has_the_joint_forms_gradients(mask_name):
 
     def loss(form):
         def fn(mean, chol):
-            cov = chol @ chol.T
-            if form == "joint":
-                new_mean, new_cov, ll = condition(mean, cov, obs, mask, noise_cov)
-            else:
-                new_mean, new_cov, ll = condition_sequential(mean, cov, obs, mask, np.diag(noise_cov))
+            new_mean, new_cov, ll = condition_in_form(form, mean, chol @ chol.T, obs, mask, noise_cov)
             return ll + jnp.sum(new_mean**3) + jnp.sum(weights * new_cov)
 
         return fn
 
     with jax.enable_x64(True):
         args = (jnp.asarray(mean), jnp.asarray(chol))
-        want = jax.grad(loss("joint"), argnums=(0, 1))(*args)
-        got = jax.grad(loss("sequential"), argnums=(0, 1))(*args)
+        want = jax.grad(loss("whitened"), argnums=(0, 1))(*args)
+        got = jax.grad(loss(form), argnums=(0, 1))(*args)
     for g, w in zip(got, want, strict=True):
         np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-10)
 

@@ -36,7 +36,7 @@ BAD_INPUTS = [
     (["policy=beta"], "policy='beta' is unknown; allowed: gaussian, tanh_gaussian"),
     (["method=bmi", "num_imputations=0"], "num_imputations=0: must be a positive integer"),
     (["activation=relu"], "activation='relu' is unknown; allowed: tanh, swish"),
-    (["kalman_update=qr"], "kalman_update='qr' is unknown; allowed: joint, sequential"),
+    (["kalman_update=qr"], "kalman_update='qr' is unknown; allowed: whitened, joseph, sequential"),
     (["value_layers=0"], "value_layers=0: must be a positive integer"),
     (["value_hidden_size=-1"], "value_hidden_size=-1: must be an integer >= 0"),
     (["model_hidden_size=128"], "model_hidden_size=128 with share_first_layer=True"),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from bippo_jax import normalization
 from bippo_jax.belief import Belief
@@ -189,13 +190,14 @@ def test_bi_linearized_predict_carries_the_belief_covariance_through_the_jacobia
     assert np.all(np.diagonal(prior(linearized, previous).cov) > np.diagonal(noise_only))
 
 
-def test_bi_sequential_kalman_update_gives_the_joint_step_and_gradients():
-    """kalman_update=sequential changes how BI's update is computed, not what: the step's belief,
-    loss and the loss's gradient in every parameter agree with the joint form's (float64, so
-    that the comparison is of the algebra, not of float32 rounding)."""
+@pytest.mark.parametrize("form", ["joseph", "sequential"])
+def test_bi_kalman_update_forms_give_the_same_step_and_gradients(form):
+    """kalman_update changes how BI's update is computed, not what: the step's belief, loss
+    and the loss's gradient in every parameter agree with the default (whitened) form's
+    (float64, so that the comparison is of the algebra, not of float32 rounding)."""
     rng = np.random.default_rng(8)
     joint = make_agent(make_config({"method": "bi"}), D, A)
-    sequential = make_agent(make_config({"method": "bi", "kalman_update": "sequential"}), D, A)
+    sequential = make_agent(make_config({"method": "bi", "kalman_update": form}), D, A)
     with jax.enable_x64(True):
         params = joint.init(jax.random.PRNGKey(3))
         params = jax.tree.map(

@@ -62,7 +62,7 @@ class BeliefImputer:
     belief_features: str = "diag"
     share_first_layer: bool = True
     predict_covariance: str = "model"  # "model" (the paper) or "linearized" (EKF), see the module doc
-    kalman_update: str = "joint"  # belief.KALMAN_FORMS: one Cholesky of the observed block, or D scalar updates
+    kalman_update: str = "whitened"  # belief.KALMAN_FORMS (see Config's doc)
     name: str = "bi"
     observes_clean: bool = False
     trains_through_state: bool = False  # its belief enters each step under a stop-gradient
