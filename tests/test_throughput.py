@@ -68,3 +68,42 @@ def test_compile_probe_names_a_bad_override_before_compiling():
 
     with pytest.raises(ConfigError, match="kalman_update='qr' is unknown"):
         compile_probe.main(["--tiny", "--methods", "zero,bi:kalman_update=qr"])
+
+
+def test_profile_attributes_device_time_to_the_librarys_scopes():
+    """A hand-made trace in the shape jax 0.11.2 writes on the GPU: op names from args.name,
+    CUDA-graph kernels apart, the 'XLA Modules' summary line not counted twice."""
+    from benchmarks import profile_trainer
+
+    assert profile_trainer.scope_path("jit(f)/rollout/while/body/env_step/add") == "rollout/env_step"
+    assert (
+        profile_trainer.scope_path("jit(f)/minibatch_loss/transpose(jvp(replay_steps))/kalman_update/trsm")
+        == "minibatch_loss/replay_steps/kalman_update [bwd]"
+    )
+    assert profile_trainer.scope_path("jit(f)/transitions/add") == "other"  # whole names only
+
+    def kernel(tid, dur, **args):
+        return {"ph": "X", "pid": 1, "tid": tid, "ts": 0.0, "dur": dur, "name": "k", "args": args}
+
+    trace = {
+        "traceEvents": [
+            {"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/device:GPU:0"}},
+            {"ph": "M", "pid": 1, "tid": 7, "name": "thread_name", "args": {"name": "Stream #7(Compute)"}},
+            {"ph": "M", "pid": 1, "tid": 8, "name": "thread_name", "args": {"name": "XLA Modules"}},
+            {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/host:CPU"}},
+            kernel(7, 30.0, hlo_op="triangular-solve.1", name="jit(f)/minibatch_loss/refilter_scan/kalman_update/t"),
+            kernel(7, 50.0, hlo_op="command_buffer_3", tf_op="XlaModule:"),
+            kernel(7, 20.0, hlo_op="fusion.2"),
+            kernel(8, 1000.0, hlo_op="jit_f"),
+            {"ph": "X", "pid": 2, "tid": 1, "ts": 0.0, "dur": 500.0, "name": "host work"},
+        ]
+    }
+    events, threads = profile_trainer.device_events(trace)
+    summary = profile_trainer.summarize(events, threads, {"fusion.2": "jit(f)/rollout/env_step/add"})
+    shares = {row["scope"]: row["share"] for row in summary["scopes"]}
+    assert summary["device_us"] == 100.0
+    assert shares == {
+        "CUDA graphs (unnamed)": 0.5,
+        "minibatch_loss/refilter_scan/kalman_update": 0.3,
+        "rollout/env_step": 0.2,
+    }
