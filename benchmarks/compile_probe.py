@@ -13,13 +13,8 @@ setting in the same device call. The JSON keeps ``XLA_FLAGS`` next to the rows.
 from __future__ import annotations
 
 import argparse
-import atexit
 import json
 import os
-import shutil
-import tempfile
-
-import jax
 
 from benchmarks import measure, report
 
@@ -27,20 +22,15 @@ from benchmarks import measure, report
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--methods", default="bi", help="comma-separated, each may carry overrides (bi:key=value)")
-    parser.add_argument("--env", default=None)
-    parser.add_argument("--num-envs", type=int, default=None)
-    parser.add_argument("--tiny", action="store_true", help="the CPU sizes")
+    measure.add_trainer_size_arguments(parser)
     parser.add_argument("--out", default=None, help="write the rows and metadata as JSON here")
     args = parser.parse_args(argv)
-    sizes = measure.TINY_SIZES if args.tiny else measure.GPU_SIZES
-    env, num_envs = args.env or sizes.env, args.num_envs or sizes.num_envs
+    sizes, env, num_envs = measure.trainer_sizes(args)
     methods = [m for m in args.methods.split(",") if m]
     for method in methods:
         measure.trainer_config(sizes, method, env, num_envs)  # bad keys fail before compiling
 
-    cache_dir = tempfile.mkdtemp(prefix="compile-probe-jax-cache-")
-    atexit.register(shutil.rmtree, cache_dir, ignore_errors=True)
-    jax.config.update("jax_compilation_cache_dir", cache_dir)
+    measure.use_fresh_compilation_cache("compile-probe-jax-cache-")
 
     flags = os.environ.get("XLA_FLAGS", "")
     meta = report.metadata({"methods": methods, "env": env, "num_envs": num_envs, "xla_flags": flags})

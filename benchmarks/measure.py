@@ -7,9 +7,13 @@ ready). ``Sizes`` holds what the suites measure, at GPU sizes or the CPU's ``--t
 
 from __future__ import annotations
 
+import argparse
+import atexit
 import dataclasses
 import functools
+import shutil
 import statistics
+import tempfile
 import time
 from collections.abc import Callable
 from typing import Any
@@ -134,6 +138,26 @@ def parse_method(spec: str) -> tuple[str, dict[str, str]]:
     and config overrides on top of the benchmark's layout (a row's name is the whole spec)."""
     method, *settings = spec.split(":")
     return method, parse_overrides(settings)
+
+
+def use_fresh_compilation_cache(prefix: str) -> None:
+    """Points JAX's persistent compilation cache at a new folder of this process (removed
+    at exit), so that compile_s measures compilation, not a hit from an earlier run."""
+    cache_dir = tempfile.mkdtemp(prefix=prefix)
+    atexit.register(shutil.rmtree, cache_dir, ignore_errors=True)
+    jax.config.update("jax_compilation_cache_dir", cache_dir)
+
+
+def add_trainer_size_arguments(parser: argparse.ArgumentParser) -> None:
+    """--env, --num-envs, --tiny: where a trainer-row script measures (see ``trainer_sizes``)."""
+    parser.add_argument("--env", default=None, help="task (default: the sizes' own, ant on the GPU)")
+    parser.add_argument("--num-envs", type=int, default=None)
+    parser.add_argument("--tiny", action="store_true", help="the CPU sizes")
+
+
+def trainer_sizes(args: argparse.Namespace) -> tuple[Sizes, str, int]:
+    sizes = TINY_SIZES if args.tiny else GPU_SIZES
+    return sizes, args.env or sizes.env, args.num_envs or sizes.num_envs
 
 
 def trainer_config(sizes: Sizes, method: str, env: str, num_envs: int) -> Config:

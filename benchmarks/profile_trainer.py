@@ -149,20 +149,15 @@ def summarize(events: list[dict], thread: dict[tuple, str], names: dict[str, str
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--method", default="bi", help="a method, may carry overrides (bi:key=value)")
-    parser.add_argument("--env", default=None)
-    parser.add_argument("--num-envs", type=int, default=None)
-    parser.add_argument("--tiny", action="store_true", help="the CPU sizes")
+    measure.add_trainer_size_arguments(parser)
     parser.add_argument("--out", required=True, help="folder for profile_summary.json and the trace")
     parser.add_argument("--max-trace-mb", type=float, default=40.0)
     args = parser.parse_args(argv)
-    sizes = measure.TINY_SIZES if args.tiny else measure.GPU_SIZES
-    env, num_envs = args.env or sizes.env, args.num_envs or sizes.num_envs
+    sizes, env, num_envs = measure.trainer_sizes(args)
     config = measure.trainer_config(sizes, args.method, env, num_envs)  # bad keys fail before compiling
     os.makedirs(args.out, exist_ok=True)
 
-    cache_dir = tempfile.mkdtemp(prefix="profile-jax-cache-")
-    atexit.register(shutil.rmtree, cache_dir, ignore_errors=True)
-    jax.config.update("jax_compilation_cache_dir", cache_dir)
+    measure.use_fresh_compilation_cache("profile-jax-cache-")
 
     train_fn = make_train(config)
     key = jax.random.PRNGKey(config.seed)

@@ -39,16 +39,11 @@ short keeps what it measured) and a PNG; the markdown tables are printed last.
 from __future__ import annotations
 
 import argparse
-import atexit
 import dataclasses
 import os
-import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Callable
-
-import jax
 
 # bippo_jax before any JAX computation: its import sizes XLA's CPU thread pool.
 import bippo_jax  # noqa: F401  (import order)
@@ -66,6 +61,7 @@ from benchmarks.measure import (
     measure_trainer,
     parse_method,
     trainer_config,
+    use_fresh_compilation_cache,
 )
 from bippo_jax.config import METHOD_NAMES
 
@@ -272,9 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.compile_cache:
         # compile_s must measure compilation, not a hit from an earlier run: a cache of this
         # process only (it still serves Brax's second, identical compile: brax_ppo.py).
-        cache_dir = tempfile.mkdtemp(prefix="throughput-jax-cache-")
-        atexit.register(shutil.rmtree, cache_dir, ignore_errors=True)
-        jax.config.update("jax_compilation_cache_dir", cache_dir)
+        use_fresh_compilation_cache("throughput-jax-cache-")
     methods = []
     for method in args.methods.split(","):
         if parse_method(method)[0] in METHOD_NAMES:
