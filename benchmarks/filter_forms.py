@@ -29,12 +29,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bippo_jax.belief import condition, condition_joseph, condition_sequential
+from bippo_jax.belief import KALMAN_FORMS, condition_in_form, condition_sequential
 
 FORMS = {
-    "whitened": lambda mean, cov, obs, mask, var: condition(mean, cov, obs, mask, jnp.diag(var)),
-    "joseph": lambda mean, cov, obs, mask, var: condition_joseph(mean, cov, obs, mask, jnp.diag(var)),
-    "sequential": lambda mean, cov, obs, mask, var: condition_sequential(mean, cov, obs, mask, var),
+    **{
+        form: lambda mean, cov, obs, mask, var, form=form: condition_in_form(form, mean, cov, obs, mask, jnp.diag(var))
+        for form in KALMAN_FORMS
+    },
     "sequential_unrolled": lambda mean, cov, obs, mask, var: condition_sequential(
         mean, cov, obs, mask, var, unroll=True
     ),

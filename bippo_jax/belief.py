@@ -230,11 +230,30 @@ def filter_step(
     or the initial belief b̃_1 at an episode's first step (``is_first``). Returns (b_t, b̃_t, log p(H x_t | b̃_t, Σε)).
     ``form`` picks the update's formulation (``KALMAN_FORMS``; ``sequential`` needs a diagonal Σε).
     """
-    predicted = predict_fn(previous, prev_action)
-    prior = jax.tree.map(lambda a, b: jnp.where(is_first, a, b), initial, predicted)
+    prior = predict_prior(predict_fn, initial, previous, prev_action, is_first)
     # kalman_update and masked_log_likelihood(x, w, μ̃, Σ̃ + Σε) share S: factor it once.
     new_mean, new_cov, log_lik = condition_in_form(form, prior.mean, prior.cov, obs, mask, noise_cov)
     return Belief(new_mean, new_cov), prior, log_lik
+
+
+def predict_prior(
+    predict_fn: PredictFn, initial: Belief, previous: Belief, prev_action: jax.Array, is_first: jax.Array
+) -> Belief:
+    """b̃_t: predict_fn(b_{t−1}, a_{t−1}), or the initial belief b̃_1 where ``is_first``."""
+    predicted = predict_fn(previous, prev_action)
+    return jax.tree.map(lambda a, b: jnp.where(is_first, a, b), initial, predicted)
+
+
+def log_likelihood_in_form(form: str, obs, mask, mean, cov, noise_cov) -> jax.Array:
+    """log N(H x | H μ̃, H (Σ̃ + Σε) Hᵀ) alone, as ``condition_in_form(form, ...)`` computes it:
+    one Cholesky factor and one triangular solve of a vector for the matrix forms; the D
+    scalar updates for ``sequential`` (so that that form stays free of factorizations)."""
+    if form == "sequential":
+        return condition_sequential(mean, cov, obs, mask, jnp.diagonal(noise_cov))[2]
+    if form not in KALMAN_FORMS:
+        raise ValueError(f"unknown Kalman update form {form!r}; allowed: {', '.join(KALMAN_FORMS)}")
+    with jax.named_scope("kalman_update"):
+        return masked_log_likelihood(obs, mask, mean, cov + noise_cov)
 
 
 def filter_sequence(

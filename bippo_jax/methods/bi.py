@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bippo_jax import normalization
-from bippo_jax.belief import Belief, condition_sequential, filter_step, masked_log_likelihood, symmetrize
+from bippo_jax.belief import Belief, filter_step, log_likelihood_in_form, predict_prior, symmetrize
 from bippo_jax.methods.base import Imputation, StepInput
 from bippo_jax.networks import InitialBelief, Torso, TransitionHead
 
@@ -144,13 +144,10 @@ class BeliefImputer:
         of a vector, without the gain's D right-hand sides or the Joseph form's products.
         """
         predict, initial = self._predict_fn(params, inp.obs.shape[-1], first_layer)
-        predicted = predict(jax.lax.stop_gradient(state), inp.prev_action)
-        prior = jax.tree.map(lambda a, b: jnp.where(inp.is_first, a, b), initial, predicted)
-        if self.kalman_update == "sequential":
-            _, _, log_lik = condition_sequential(prior.mean, prior.cov, inp.obs, inp.mask, noise_var)
-        else:
-            with jax.named_scope("kalman_update"):
-                log_lik = masked_log_likelihood(inp.obs, inp.mask, prior.mean, prior.cov + jnp.diag(noise_var))
+        prior = predict_prior(predict, initial, jax.lax.stop_gradient(state), inp.prev_action, inp.is_first)
+        log_lik = log_likelihood_in_form(
+            self.kalman_update, inp.obs, inp.mask, prior.mean, prior.cov, jnp.diag(noise_var)
+        )
         return self._imputation(posterior, log_lik)
 
     def renormalize(self, state: Belief, old, new):
