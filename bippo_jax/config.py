@@ -102,6 +102,10 @@ class Config:
         bootstrap) with the current parameters and redo GAE, as Brax's PPO does (inside
         each minibatch) and Andrychowicz et al. 2021 recommend; else GAE once per update
         on the rollout's values (Baselines, the paper). Costs one forward pass per epoch.
+      advantage_horizon: GAE restarts every this many rollout steps, each window
+        bootstrapped from V of the step after it, as Brax's PPO computes GAE within each
+        unroll (5 steps on Ant); 0 = one segment over the whole rollout (Baselines, the
+        paper). Must divide unroll_length.
       refilter: when the update recomputes the carried imputer states (BI's beliefs, EI's
         and FA's imputations) with the current model (Algorithm 1, line 14):
         ``minibatch``, every minibatch re-filters its sequences from their stored starts
@@ -178,6 +182,7 @@ class Config:
     normalize_rewards: bool = True
     normalize_observations: bool = True
     recompute_advantages: bool = False
+    advantage_horizon: int = 0
     refilter: str = "minibatch"
 
     total_steps: int = 100_000
@@ -470,6 +475,15 @@ def validate(config: Config) -> None:
     if c.unroll_length % c.seq_len:
         raise ConfigError(
             f"seq_len={c.seq_len} does not divide unroll_length={c.unroll_length}; choose a seq_len that divides it"
+        )
+    if not isinstance(c.advantage_horizon, int) or isinstance(c.advantage_horizon, bool) or c.advantage_horizon < 0:
+        raise ConfigError(
+            f"advantage_horizon={c.advantage_horizon!r}: must be an integer >= 0 (0 = the whole rollout)"
+        )
+    if c.advantage_horizon and c.unroll_length % c.advantage_horizon:
+        raise ConfigError(
+            f"advantage_horizon={c.advantage_horizon} does not divide unroll_length={c.unroll_length}; "
+            "choose one that divides it, or 0 for the whole rollout"
         )
     if c.num_sequences % c.num_minibatches:
         raise ConfigError(

@@ -41,6 +41,36 @@ def gae(
     return advantages, advantages + values
 
 
+def windowed_gae(
+    rewards: jax.Array,
+    values: jax.Array,
+    bootstrap_value: jax.Array,
+    terminations: jax.Array,
+    truncations: jax.Array,
+    gamma: float,
+    gae_lambda: float,
+    window: int,
+) -> tuple[jax.Array, jax.Array]:
+    """GAE restarted every ``window`` steps of a [T, ...] segment (``window`` divides T).
+
+    Each window [k·w, (k+1)·w) is its own segment for ``gae``, bootstrapped from V_{(k+1)·w}
+    (the last from ``bootstrap_value``): Â_t sums δ only up to the end of t's window. This is
+    how Brax's PPO computes advantages, within each unroll of ``unroll_length`` steps
+    (5 for Ant), which leans on V more than one long segment. ``window = T`` is ``gae``.
+    """
+    num_windows = rewards.shape[0] // window
+
+    def split(x):
+        return x.reshape((num_windows, window) + x.shape[1:])
+
+    window_bootstrap = jnp.concatenate([values[window::window], bootstrap_value[None]], axis=0)
+    per_window = jax.vmap(gae, in_axes=(0, 0, 0, 0, 0, None, None))
+    advantages, targets = per_window(
+        split(rewards), split(values), window_bootstrap, split(terminations), split(truncations), gamma, gae_lambda
+    )
+    return advantages.reshape(rewards.shape), targets.reshape(rewards.shape)
+
+
 def normalize_advantages(advantages: jax.Array) -> jax.Array:
     return (advantages - advantages.mean()) / (advantages.std() + 1e-8)
 

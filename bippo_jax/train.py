@@ -332,7 +332,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             )
 
         def advantages_and_targets(values, bootstrap):  # values [T, B], bootstrap [B]
-            return losses.gae(
+            return losses.windowed_gae(
                 rewards,
                 values,
                 bootstrap,
@@ -340,6 +340,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
                 flat_time(transitions.truncation),
                 config.gamma,
                 config.gae_lambda,
+                config.advantage_horizon or config.unroll_length,
             )
 
         advantages, targets = advantages_and_targets(flat_time(transitions.value), bootstrap)

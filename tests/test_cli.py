@@ -38,6 +38,8 @@ BAD_INPUTS = [
     (["activation=relu"], "activation='relu' is unknown; allowed: tanh, swish"),
     (["kalman_update=qr"], "kalman_update='qr' is unknown; allowed: whitened, joseph, sequential"),
     (["value_layers=0"], "value_layers=0: must be a positive integer"),
+    (["advantage_horizon=-1"], "advantage_horizon=-1: must be an integer >= 0"),
+    (["advantage_horizon=5"], "advantage_horizon=5 does not divide unroll_length=64"),
     (["value_hidden_size=-1"], "value_hidden_size=-1: must be an integer >= 0"),
     (["model_hidden_size=128"], "model_hidden_size=128 with share_first_layer=True"),
 ]
