@@ -477,9 +477,7 @@ def validate(config: Config) -> None:
             f"seq_len={c.seq_len} does not divide unroll_length={c.unroll_length}; choose a seq_len that divides it"
         )
     if not isinstance(c.advantage_horizon, int) or isinstance(c.advantage_horizon, bool) or c.advantage_horizon < 0:
-        raise ConfigError(
-            f"advantage_horizon={c.advantage_horizon!r}: must be an integer >= 0 (0 = the whole rollout)"
-        )
+        raise ConfigError(f"advantage_horizon={c.advantage_horizon!r}: must be an integer >= 0 (0 = the whole rollout)")
     if c.advantage_horizon and c.unroll_length % c.advantage_horizon:
         raise ConfigError(
             f"advantage_horizon={c.advantage_horizon} does not divide unroll_length={c.unroll_length}; "
