@@ -168,6 +168,9 @@ def trainer_config(sizes: Sizes, method: str, env: str, num_envs: int) -> Config
         raise ValueError(f"steps per update {sizes.steps_per_update} do not split over {num_envs} envs")
     unroll = sizes.steps_per_update // num_envs
     seq_len = max(d for d in range(1, min(sizes.seq_len, unroll) + 1) if unroll % d == 0)
+    # The preset's GAE windows where they divide the rollout (env counts other than 4096
+    # change it), else one window; either way the same work to within a few flops.
+    horizon = make_config({"preset": "gpu"}).advantage_horizon
     layout = dict(
         preset="gpu",
         env=env,
@@ -179,6 +182,7 @@ def trainer_config(sizes: Sizes, method: str, env: str, num_envs: int) -> Config
         num_envs=num_envs,
         unroll_length=unroll,
         seq_len=seq_len,
+        advantage_horizon=horizon if unroll % horizon == 0 else 0,
         num_minibatches=sizes.num_minibatches,
         total_steps=sizes.updates * sizes.steps_per_update,
         eval_every=0,

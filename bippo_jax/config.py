@@ -269,6 +269,10 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     # learned ~2x slower than Brax:
     # separate first layers (a value loss on 10x-scaled rewards would dominate a shared
     # one) and 16-step sequences, so a minibatch draws from 640 envs' sequences, not 128.
+    # GAE within 5-step windows, as Brax computes it within each 5-step unroll: one seed
+    # on a 128-env CPU Ant layout (2026-12-15, experiments/results/cpu_ant_reference),
+    # the oracle's evaluation at ~1M steps rose from 188 to 656 with it (Brax's PPO: 446
+    # at 0.9M, 638 at 1.1M); GAE over the whole 80-step rollout was the gap to Brax.
     "gpu": dict(
         episode_length=1000,
         total_steps=50_000_000,
@@ -283,6 +287,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         normalize_rewards=False,
         max_grad_norm=float("inf"),
         entropy_coef=0.0,
+        advantage_horizon=5,
         eval_every=5,
         num_eval_envs=128,
         log_every=5,

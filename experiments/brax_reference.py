@@ -11,7 +11,8 @@ split into the same number of minibatches: Brax collects ``batch_size · num_min
 sequences of ``unroll_length`` steps per update; ours collects ``num_envs × unroll_length``
 steps, with ``unroll_length = brax_unroll · brax_batch · brax_minibatches / num_envs``, and
 (for the oracle) cuts them into sequences of Brax's unroll length, so a minibatch holds the
-same number of the same kind of sequences. The other PPO settings are our ``gpu`` preset,
+same number of the same kind of sequences, and computes GAE within windows of that length
+(``advantage_horizon``), as Brax does within each unroll. The other PPO settings are our ``gpu`` preset,
 which has Brax's γ = 0.97, reward scaling 10, 4 epochs and lr 3e-4 (no entropy bonus since 2026-12-14).
 
 Writes one learning curve CSV per run (reward vs env steps), a JSON summary with device,
@@ -152,6 +153,7 @@ def main() -> None:
         num_envs=args.num_envs,
         unroll_length=brax_steps_per_update // args.num_envs,
         num_minibatches=args.brax_num_minibatches,
+        advantage_horizon=args.brax_unroll_length,  # Brax computes GAE within each unroll
         sigma=1.0,
         eval_every=args.eval_every,
         num_eval_envs=args.num_eval_envs,
