@@ -9,8 +9,9 @@ take the GPU one at a time, so every steps/s figure is that of an unshared devic
 Suites (on top of the ``gpu`` preset, Brax's Ant sample layout, evaluated as Brax
 evaluates: one full episode in each of 128 fresh envs, sampled actions, every 3 updates):
   ``ant_ppo``: the oracle ``ppo`` on clean Ant under the PPO differences left between us
-    and Brax's PPO (issue 2): the entropy bonus, the policy parameterization, advantages
-    recomputed every epoch, Brax's network shapes (policy 4×32, value 5×256, swish).
+    and Brax's PPO (issue 2): GAE over the whole rollout instead of 5-step windows, the
+    entropy bonus, the policy parameterization, advantages recomputed every epoch, Brax's
+    network shapes (policy 4×32, value 5×256, swish).
   ``methods``: every method on Ant under the paper's MAR corruption η = 0.3, σ = 1, same
     budget and seed (issue 3); the oracle ``ppo`` sees clean observations.
 ``--set KEY=VALUE`` applies to every run of the suite; ``--only a,b`` picks runs by name.
@@ -46,6 +47,7 @@ SUITES: dict[str, dict[str, dict]] = {
         name: dict(method="ppo", eta=0.0, **settings)
         for name, settings in {
             "ppo": {},
+            "ppo_gae_whole_rollout": dict(advantage_horizon=0),  # the gpu preset before 2026-12-15
             "ppo_entropy001": dict(entropy_coef=0.01),  # the gpu preset before 2026-12-14
             "ppo_tanh": dict(policy="tanh_gaussian"),
             "ppo_recompute": dict(recompute_advantages=True),
