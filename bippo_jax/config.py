@@ -273,6 +273,8 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     # on a 128-env CPU Ant layout (2026-12-15, experiments/results/cpu_ant_reference),
     # the oracle's evaluation at ~1M steps rose from 188 to 656 with it (Brax's PPO: 446
     # at 0.9M, 638 at 1.1M); GAE over the whole 80-step rollout was the gap to Brax.
+    # An Ant setting, as γ and the reward scale are: on CPU Hopper (64 envs, 300k steps)
+    # 10-step windows lowered the oracle from 309 to ~200 (experiments/results/NOTES.md).
     "gpu": dict(
         episode_length=1000,
         total_steps=50_000_000,
