@@ -269,10 +269,10 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     # learned ~2x slower than Brax:
     # separate first layers (a value loss on 10x-scaled rewards would dominate a shared
     # one) and 16-step sequences, so a minibatch draws from 640 envs' sequences, not 128.
-    # GAE within 5-step windows, as Brax computes it within each 5-step unroll: one seed
-    # on a 128-env CPU Ant layout (2026-12-15, experiments/results/cpu_ant_reference),
-    # the oracle's evaluation at ~1M steps rose from 188 to 656 with it (Brax's PPO: 446
-    # at 0.9M, 638 at 1.1M); GAE over the whole 80-step rollout was the gap to Brax.
+    # GAE within 5-step windows, as Brax computes it within each 5-step unroll: on a
+    # 128-env CPU Ant layout (2026-12-15, experiments/results/cpu_ant_reference) the
+    # oracle's evaluation at 0.82M steps rose from 102/70 to 656/476 (seeds 0/1; Brax's
+    # PPO: 343); GAE over the whole 80-step rollout was the gap to Brax.
     # An Ant setting, as γ and the reward scale are: on CPU Hopper (64 envs, 300k steps)
     # 10-step windows lowered the oracle from 309 to ~200 (experiments/results/NOTES.md).
     "gpu": dict(

@@ -4,7 +4,8 @@ One call of ``train_fn(key, eta, sigma)`` is the whole run: ``lax.scan`` over up
 
   1. rollout: num_envs environments × unroll_length steps (``rollout.rollout``), storing
      the agent state at every seq_len-step sequence start;
-  2. GAE on the stored values (``losses.gae``);
+  2. GAE on the stored values (``losses.windowed_gae``: over the whole rollout, or
+     restarted every ``advantage_horizon`` steps as Brax's PPO does);
   3. update_epochs passes of num_minibatches minibatches of whole sequences: the agent
      re-runs every sequence from its stored start with the *current* parameters (BI-PPO
      re-filters its beliefs: Algorithm 1, line 14) and J = −L^policy + λv L^value −
