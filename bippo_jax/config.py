@@ -272,7 +272,8 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     # GAE within 5-step windows, as Brax computes it within each 5-step unroll: on a
     # 128-env CPU Ant layout (2026-12-15, experiments/results/cpu_ant_reference) the
     # oracle's evaluation at 0.82M steps rose from 102/70 to 656/476 (seeds 0/1; Brax's
-    # PPO: 343); GAE over the whole 80-step rollout was the gap to Brax.
+    # PPO: 343), and at 512 envs from 79 to 323 at 2M (Brax: 434): GAE over the whole
+    # 80-step rollout was most of the gap to Brax.
     # An Ant setting, as γ and the reward scale are: on CPU Hopper (64 envs, 300k steps)
     # 10-step windows lowered the oracle from 309 to ~200 (experiments/results/NOTES.md).
     "gpu": dict(
