@@ -18,12 +18,17 @@ def gae(
     truncations: jax.Array,
     gamma: float,
     gae_lambda: float,
+    window: int | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Generalized advantage estimation over a time-major segment ([T, ...]).
 
     δ_t = r_t + γ (1 − term_t) V_{t+1} − V_t and Â_t = δ_t + γλ (1 − done_t) Â_{t+1}.
     A truncated step (time limit) has no valid successor value in an auto-resetting env,
     so, as in Brax, its δ is zeroed and the recursion restarts there.
+    ``window`` (dividing T) also restarts the recursion after every ``window`` steps: the
+    last step of each window keeps its δ, bootstrapped from V_{t+1}, so Â_t sums δ only up
+    to the end of t's window. This is how Brax's PPO computes advantages, within each
+    unroll (5 steps on Ant), which leans on V more than one long segment. None = T.
     Returns (advantages, value targets Â + V).
     """
     next_values = jnp.concatenate([values[1:], bootstrap_value[None]], axis=0)
@@ -31,6 +36,9 @@ def gae(
     not_terminated = 1.0 - terminations
     deltas = (rewards + gamma * not_terminated * next_values - values) * not_truncated
     continues = gamma * gae_lambda * not_terminated * not_truncated
+    if window is not None:
+        steps = jnp.arange(rewards.shape[0]).reshape((-1,) + (1,) * (rewards.ndim - 1))
+        continues = continues * (steps % window != window - 1)
 
     def backward(acc, inputs):
         delta, cont = inputs
@@ -39,36 +47,6 @@ def gae(
 
     _, advantages = jax.lax.scan(backward, jnp.zeros_like(bootstrap_value), (deltas, continues), reverse=True)
     return advantages, advantages + values
-
-
-def windowed_gae(
-    rewards: jax.Array,
-    values: jax.Array,
-    bootstrap_value: jax.Array,
-    terminations: jax.Array,
-    truncations: jax.Array,
-    gamma: float,
-    gae_lambda: float,
-    window: int,
-) -> tuple[jax.Array, jax.Array]:
-    """GAE restarted every ``window`` steps of a [T, ...] segment (``window`` divides T).
-
-    Each window [k·w, (k+1)·w) is its own segment for ``gae``, bootstrapped from V_{(k+1)·w}
-    (the last from ``bootstrap_value``): Â_t sums δ only up to the end of t's window. This is
-    how Brax's PPO computes advantages, within each unroll of ``unroll_length`` steps
-    (5 for Ant), which leans on V more than one long segment. ``window = T`` is ``gae``.
-    """
-    num_windows = rewards.shape[0] // window
-
-    def split(x):
-        return x.reshape((num_windows, window) + x.shape[1:])
-
-    window_bootstrap = jnp.concatenate([values[window::window], bootstrap_value[None]], axis=0)
-    per_window = jax.vmap(gae, in_axes=(0, 0, 0, 0, 0, None, None))
-    advantages, targets = per_window(
-        split(rewards), split(values), window_bootstrap, split(terminations), split(truncations), gamma, gae_lambda
-    )
-    return advantages.reshape(rewards.shape), targets.reshape(rewards.shape)
 
 
 def normalize_advantages(advantages: jax.Array) -> jax.Array:

@@ -4,8 +4,8 @@ One call of ``train_fn(key, eta, sigma)`` is the whole run: ``lax.scan`` over up
 
   1. rollout: num_envs environments × unroll_length steps (``rollout.rollout``), storing
      the agent state at every seq_len-step sequence start;
-  2. GAE on the stored values (``losses.windowed_gae``: over the whole rollout, or
-     restarted every ``advantage_horizon`` steps as Brax's PPO does);
+  2. GAE on the stored values (``losses.gae``: over the whole rollout, or restarted
+     every ``advantage_horizon`` steps as Brax's PPO does);
   3. update_epochs passes of num_minibatches minibatches of whole sequences: the agent
      re-runs every sequence from its stored start with the *current* parameters (BI-PPO
      re-filters its beliefs: Algorithm 1, line 14) and J = −L^policy + λv L^value −
@@ -333,7 +333,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             )
 
         def advantages_and_targets(values, bootstrap):  # values [T, B], bootstrap [B]
-            return losses.windowed_gae(
+            return losses.gae(
                 rewards,
                 values,
                 bootstrap,
@@ -341,7 +341,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
                 flat_time(transitions.truncation),
                 config.gamma,
                 config.gae_lambda,
-                config.advantage_horizon or config.unroll_length,
+                window=config.advantage_horizon or None,
             )
 
         advantages, targets = advantages_and_targets(flat_time(transitions.value), bootstrap)

@@ -32,21 +32,40 @@ def test_gae_bootstraps_the_last_step():
     np.testing.assert_allclose(adv[0, 0], 1.0 + 0.9 * 5.0 - 2.0, rtol=1e-6)
 
 
-def test_windowed_gae_hand_computed():
+def test_gae_in_windows_hand_computed():
     """Two windows of two steps: the first bootstraps from V_2, not from its own chain."""
     gamma, lam = 0.9, 0.5
     rewards = jnp.array([[1.0], [2.0], [3.0], [4.0]])
     values = jnp.array([[0.5], [1.0], [1.5], [2.0]])
     none = jnp.zeros((4, 1))
-    adv, targets = losses.windowed_gae(rewards, values, jnp.array([10.0]), none, none, gamma, lam, window=2)
+    adv, targets = losses.gae(rewards, values, jnp.array([10.0]), none, none, gamma, lam, window=2)
     # window 2: δ3 = 4 + 0.9·10 − 2 = 11, Â3 = 11; δ2 = 3 + 0.9·2 − 1.5 = 3.3, Â2 = 3.3 + 0.45·11 = 8.25
     # window 1 ends at step 1, bootstrapped from V_2 = 1.5: δ1 = 2 + 0.9·1.5 − 1 = 2.35, Â1 = 2.35;
     # δ0 = 1 + 0.9·1 − 0.5 = 1.4, Â0 = 1.4 + 0.45·2.35 = 2.4575
     np.testing.assert_allclose(adv[:, 0], [2.4575, 2.35, 8.25, 11.0], rtol=1e-6)
     np.testing.assert_allclose(targets[:, 0], adv[:, 0] + values[:, 0], rtol=1e-6)
     whole = losses.gae(rewards, values, jnp.array([10.0]), none, none, gamma, lam)
-    one_window = losses.windowed_gae(rewards, values, jnp.array([10.0]), none, none, gamma, lam, window=4)
+    one_window = losses.gae(rewards, values, jnp.array([10.0]), none, none, gamma, lam, window=4)
     np.testing.assert_array_equal(np.asarray(one_window), np.asarray(whole))
+
+
+def test_gae_in_windows_equals_gae_of_each_window_bootstrapped_from_the_next_value():
+    rng = np.random.default_rng(0)
+    steps, envs, window = 20, 3, 5
+    rewards, values = (jnp.asarray(rng.normal(size=(steps, envs)), jnp.float32) for _ in range(2))
+    bootstrap = jnp.asarray(rng.normal(size=(envs,)), jnp.float32)
+    terminations = jnp.asarray(rng.uniform(size=(steps, envs)) < 0.1, jnp.float32)
+    truncations = jnp.asarray(rng.uniform(size=(steps, envs)) < 0.1, jnp.float32) * (1.0 - terminations)
+    adv, targets = losses.gae(rewards, values, bootstrap, terminations, truncations, 0.97, 0.95, window=window)
+    for start in range(0, steps, window):
+        end = start + window
+        next_value = values[end] if end < steps else bootstrap
+        part = slice(start, end)
+        expected = losses.gae(
+            rewards[part], values[part], next_value, terminations[part], truncations[part], 0.97, 0.95
+        )
+        np.testing.assert_allclose(adv[part], expected[0], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(targets[part], expected[1], rtol=1e-6, atol=1e-6)
 
 
 def test_clipped_surrogate_hand_computed():
