@@ -142,3 +142,35 @@ def test_report_writes_tables_and_figures_from_program_results(tmp_path):
     text = (tmp_path / "report.md").read_text()
     assert "| hopper | bi > fa | 30.0 vs 20.0 | yes |" in text
     assert "| hopper | bi | 0.3 | 1 | 0.500 | 0.100 |" in text and "| hopper | fa | 0.3 | 1 | — (not measured)" in text
+
+
+def test_floor_counts_the_first_episode_and_noise_shortens_it():
+    """Inverted pendulum pays 1 per step alive: the zero action keeps the pole up for the
+    whole (short) episode, and noise tips it over sooner; steps after an env's first episode
+    (it auto-resets) add nothing."""
+    import jax
+    import jax.numpy as jnp
+
+    from bippo_jax import envs
+    from experiments import floor
+
+    env = envs.make_env("inverted_pendulum", "spring", episode_length=30)
+    run = jax.jit(lambda std: floor.noise_returns(env, jax.random.PRNGKey(0), std, 16, 60))
+    still_total, still_length = run(jnp.float32(0.0))
+    noisy_total, noisy_length = run(jnp.float32(1.0))
+    np.testing.assert_allclose(still_total, 30.0)  # one 30-step episode, not the 60 steps run
+    np.testing.assert_allclose(still_length, 30.0)
+    np.testing.assert_allclose(noisy_total, noisy_length)
+    assert float(noisy_length.mean()) < 30.0
+
+
+def test_floor_rejects_bad_arguments_by_name():
+    from experiments import floor
+
+    for argv, name in (
+        (["--stds", "0,-1"], "--stds"),
+        (["--env", "cartpole"], "--env"),
+        (["--num-envs", "0"], "--num-envs"),
+    ):
+        with pytest.raises(SystemExit, match=name):
+            floor.parse_args(argv)
