@@ -291,6 +291,12 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         max_grad_norm=float("inf"),
         entropy_coef=0.0,
         advantage_horizon=5,
+        # σ₀ = e^−1 = 0.37, not 0.61: Ant pays 0.5 Σ a² for control, so the agent's first
+        # job is to quieten its noise, and a state-independent log σ moves ~lr per Adam
+        # step, which takes millions of env steps at 4096 envs. On the 512-env CPU layout
+        # the oracle rose from 323/336 to 652/710 at 2M steps (seeds 0/1; Brax's PPO 434):
+        # experiments/results/cpu_ant_reference, session 9.
+        init_log_std=-1.0,
         eval_every=5,
         num_eval_envs=128,
         log_every=5,
