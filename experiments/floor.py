@@ -5,8 +5,9 @@
 
 Some tasks pay for staying alive: Brax's Ant adds a healthy reward of 1 per step and ends
 an episode only when the torso leaves its height range, so a policy that outputs a = 0 and
-stands still collects close to 1,000 in a 1,000-step episode, more than any of our CPU Ant
-runs reached within 2M steps (2026-12-15, ``results/cpu_ant_reference``). Below that line
+stands still collects ~800–950 in a 1,000-step episode (some still end early from their
+random initial pose), more than our CPU Ant runs reached within 2M steps (2026-12-15,
+``results/cpu_ant_reference``). Below that line
 a curve measures how fast an agent stops falling and stops paying the control cost of its
 exploration noise, not how well it moves. This script prints the line: for each noise
 level σ the mean ± std return of one episode in each of ``--num-envs`` fresh environments
@@ -30,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from bippo_jax import envs
-from bippo_jax.config import ENV_NAMES
+from bippo_jax.config import BACKENDS, ENV_NAMES
 
 # σ = 0 and exp(init_log_std) for init_log_std = −1.5, −1, −0.5 (our default).
 DEFAULT_STDS = (0.0, math.exp(-1.5), math.exp(-1.0), math.exp(-0.5))
@@ -86,6 +87,8 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.env not in ENV_NAMES:
         raise SystemExit(f"--env: unknown env {args.env!r}; allowed: {', '.join(ENV_NAMES)}")
+    if args.backend not in BACKENDS:
+        raise SystemExit(f"--backend: unknown backend {args.backend!r}; allowed: {', '.join(BACKENDS)}")
     if args.squash not in SQUASHES:
         raise SystemExit(f"--squash: {args.squash!r}; allowed: {', '.join(SQUASHES)}")
     for name in ("num_envs", "episode_length"):

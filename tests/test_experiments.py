@@ -171,6 +171,7 @@ def test_floor_rejects_bad_arguments_by_name():
         (["--stds", "0,-1"], "--stds"),
         (["--env", "cartpole"], "--env"),
         (["--num-envs", "0"], "--num-envs"),
+        (["--backend", "warp"], "--backend"),
     ):
         with pytest.raises(SystemExit, match=name):
             floor.parse_args(argv)
