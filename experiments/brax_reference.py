@@ -172,6 +172,8 @@ def main() -> None:
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "device": jax.devices()[0].device_kind,
         "jax": jax.__version__,
+        # Set GIT_COMMIT on the GPU machine: its copy of the tree may carry a stale .git.
+        "git_commit": os.environ.get("GIT_COMMIT", "unknown"),
         "runs": [],
     }
     for name in args.only.split(","):
