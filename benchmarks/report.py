@@ -34,13 +34,19 @@ def _git(*args: str) -> str | None:
     return out.stdout.strip()
 
 
+def git_commit() -> str | None:
+    """The commit being run: ``GIT_COMMIT`` when set, else the checkout's HEAD.
+
+    GIT_COMMIT wins: the GPU machine's copy of the tree may carry a stale .git (on
+    2026-12-15 it reported f969dd2, dirty, for a run of 411ea10).
+    """
+    return os.environ.get("GIT_COMMIT") or _git("rev-parse", "HEAD")
+
+
 def metadata(config: dict[str, Any]) -> dict[str, Any]:
     """Device, library versions, date, git commit and the benchmark's own config."""
     device = jax.devices()[0]
-    # GIT_COMMIT wins when set: the GPU machine's copy of the tree may carry a stale .git
-    # (on 2026-12-15 it reported f969dd2, dirty, for a run of 411ea10).
-    commit = os.environ.get("GIT_COMMIT")
-    status = None if commit else _git("status", "--porcelain")
+    status = None if os.environ.get("GIT_COMMIT") else _git("status", "--porcelain")
     return {
         "device": device.platform,
         "device_kind": device.device_kind,
@@ -52,7 +58,7 @@ def metadata(config: dict[str, Any]) -> dict[str, Any]:
         "mujoco_mjx": _version("mujoco-mjx"),
         "python": platform.python_version(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "git_commit": commit or _git("rev-parse", "HEAD"),
+        "git_commit": git_commit(),
         "git_dirty": None if status is None else bool(status),
         "command": sys.argv,
         "config": config,

@@ -45,7 +45,7 @@ import jax
 import numpy as np
 
 # bippo_jax before any JAX computation: its import sizes XLA's CPU thread pool.
-from benchmarks import brax_ppo
+from benchmarks import brax_ppo, report
 from bippo_jax.config import make_config, parse_overrides
 from bippo_jax.run_io import Progress, best_episode_return
 from bippo_jax.train import make_train
@@ -172,8 +172,7 @@ def main() -> None:
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "device": jax.devices()[0].device_kind,
         "jax": jax.__version__,
-        # Set GIT_COMMIT on the GPU machine: its copy of the tree may carry a stale .git.
-        "git_commit": os.environ.get("GIT_COMMIT", "unknown"),
+        "git_commit": report.git_commit(),
         "runs": [],
     }
     for name in args.only.split(","):

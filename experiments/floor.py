@@ -30,6 +30,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from benchmarks import report
 from bippo_jax import envs
 from bippo_jax.config import BACKENDS, ENV_NAMES
 
@@ -123,7 +124,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows.append(row)
         print(f"{std:8.3f} {row['return_mean']:10.1f} {row['return_std']:10.1f} {row['length_mean']:12.1f}", flush=True)
     if args.out:
-        meta = dict(jax_version=jax.__version__, device=str(jax.devices()[0].device_kind))
+        meta = report.metadata({k: v for k, v in vars(args).items() if k != "out"})
         with open(args.out, "w") as f:
             json.dump(dict(meta, rows=rows), f, indent=1)
     return 0
