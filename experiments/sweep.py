@@ -341,11 +341,13 @@ def plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[dict
 def write_summary(args: argparse.Namespace, specs: list[dict], status: dict, wall_s: float) -> None:
     import jax
 
+    from benchmarks.report import git_commit
+
     summary = {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "device": jax.devices()[0].device_kind,
         "jax": jax.__version__,
-        "git_commit": os.environ.get("GIT_COMMIT", "unknown"),
+        "git_commit": git_commit(),
         "command": "python -m experiments.sweep "
         + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v not in (None, False, [], "")),
         "layout": args.layout,

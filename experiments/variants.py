@@ -145,12 +145,14 @@ def main() -> None:
     shutil.rmtree(scratch, ignore_errors=True)
     import jax
 
+    from benchmarks.report import git_commit
+
     summary = {
         "suite": args.suite,
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "device": jax.devices()[0].device_kind,
         "jax": jax.__version__,
-        "git_commit": os.environ.get("GIT_COMMIT", "unknown"),
+        "git_commit": git_commit(),
         "wall_s": time.perf_counter() - started,
         "runs": [],
     }
