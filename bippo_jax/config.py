@@ -297,6 +297,20 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         # the oracle rose from 323/336 to 652/710 at 2M steps (seeds 0/1; Brax's PPO 434):
         # experiments/results/cpu_ant_reference, session 9.
         init_log_std=-1.0,
+        # Brax's Ant network shapes (policy 4x32, value 5x256, swish) instead of the
+        # paper's 2x64 tanh: with 2x64 the oracle and BI-PPO learned to stand still (the
+        # ~800 floor, experiments/results/floor) and stayed there, 796 and 827 at 25M
+        # steps while Brax's PPO reached 2,003 (H100, experiments/results/ant_reference_v4).
+        # With these shapes the oracle walks: 1,756 / 2,281 at 40M steps (seeds 0/1),
+        # Brax 2,576 at 35M and BI-PPO under 30% MAR 1,089 at 26M, tracking the oracle
+        # (H100, experiments/results/ant_reference_v5). BI's transition network and EI's
+        # predictor keep 64 units: a 32-unit model would halve the paper's.
+        hidden_size=32,
+        policy_layers=4,
+        value_layers=5,
+        value_hidden_size=256,
+        activation="swish",
+        model_hidden_size=64,
         eval_every=5,
         num_eval_envs=128,
         log_every=5,

@@ -10,8 +10,8 @@ Suites (on top of the ``gpu`` preset, Brax's Ant sample layout, evaluated as Bra
 evaluates: one full episode in each of 128 fresh envs, sampled actions, every 3 updates):
   ``ant_ppo``: the oracle ``ppo`` on clean Ant under the PPO differences left between us
     and Brax's PPO (issue 2): GAE over the whole rollout instead of 5-step windows, the
-    entropy bonus, the policy parameterization, advantages recomputed every epoch, Brax's
-    network shapes (policy 4×32, value 5×256, swish).
+    entropy bonus, the policy parameterization, advantages recomputed every epoch, the
+    paper's 2×64 tanh networks instead of Brax's shapes (policy 4×32, value 5×256, swish).
   ``methods``: every method on Ant under the paper's MAR corruption η = 0.3, σ = 1, same
     budget and seed (issue 3); the oracle ``ppo`` sees clean observations.
 ``--set KEY=VALUE`` applies to every run of the suite; ``--only a,b`` picks runs by name.
@@ -39,8 +39,9 @@ import time
 
 from experiments import workers
 
-BRAX_NETWORKS = dict(
-    activation="swish", hidden_size=32, policy_layers=4, value_hidden_size=256, value_layers=5, model_hidden_size=64
+# The paper's 2x64 tanh networks; the gpu preset has had Brax's Ant shapes since 2026-12-15.
+PAPER_NETWORKS = dict(
+    activation="tanh", hidden_size=64, policy_layers=2, value_hidden_size=0, value_layers=2, model_hidden_size=0
 )
 SUITES: dict[str, dict[str, dict]] = {
     "ant_ppo": {
@@ -51,8 +52,7 @@ SUITES: dict[str, dict[str, dict]] = {
             "ppo_entropy001": dict(entropy_coef=0.01),  # the gpu preset before 2026-12-14
             "ppo_tanh": dict(policy="tanh_gaussian"),
             "ppo_recompute": dict(recompute_advantages=True),
-            "ppo_braxnet": dict(BRAX_NETWORKS),
-            "ppo_braxnet_recompute": dict(BRAX_NETWORKS, recompute_advantages=True),
+            "ppo_paper_networks": dict(PAPER_NETWORKS),  # the gpu preset before 2026-12-15
         }.items()
     },
     "methods": {
