@@ -265,8 +265,8 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     # on our clipped Gaussian it rewards wide noise, and on Ant (2026-12-14, H100, BI-PPO,
     # 7.9M steps, experiments/results/ant_bi_mcar_ppo_settings) dropping it raised the
     # evaluation reward from 54 to 82 with either network shape. Two departures from the
-    # paper's networks, after the 2026-12-13 Ant runs (experiments/results/NOTES.md)
-    # learned ~2x slower than Brax:
+    # paper besides the network shapes below, after the 2026-12-13 Ant runs
+    # (experiments/results/NOTES.md) learned ~2x slower than Brax:
     # separate first layers (a value loss on 10x-scaled rewards would dominate a shared
     # one) and 16-step sequences, so a minibatch draws from 640 envs' sequences, not 128.
     # GAE within 5-step windows, as Brax computes it within each 5-step unroll: on a
