@@ -43,6 +43,19 @@ def git_commit() -> str | None:
     return os.environ.get("GIT_COMMIT") or _git("rev-parse", "HEAD")
 
 
+def run_header() -> dict[str, Any]:
+    """The fields every experiment summary starts with: UTC date, device kind, jax version, commit.
+
+    ``metadata`` below is the benchmarks' fuller record (library versions, platform, command).
+    """
+    return {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "device": jax.devices()[0].device_kind,
+        "jax": jax.__version__,
+        "git_commit": git_commit(),
+    }
+
+
 def metadata(config: dict[str, Any]) -> dict[str, Any]:
     """Device, library versions, date, git commit and the benchmark's own config."""
     device = jax.devices()[0]

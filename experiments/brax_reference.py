@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
-import datetime
 import json
 import os
 import time
@@ -169,10 +168,7 @@ def main() -> None:
     }
     summary = {
         "env": args.env,
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "device": jax.devices()[0].device_kind,
-        "jax": jax.__version__,
-        "git_commit": report.git_commit(),
+        **report.run_header(),
         "runs": [],
     }
     for name in args.only.split(","):

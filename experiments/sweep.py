@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import datetime
 import itertools
 import json
 import os
@@ -339,15 +338,10 @@ def plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[dict
 
 
 def write_summary(args: argparse.Namespace, specs: list[dict], status: dict, wall_s: float) -> None:
-    import jax
-
-    from benchmarks.report import git_commit
+    from benchmarks.report import run_header
 
     summary = {
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "device": jax.devices()[0].device_kind,
-        "jax": jax.__version__,
-        "git_commit": git_commit(),
+        **run_header(),
         "command": "python -m experiments.sweep "
         + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v not in (None, False, [], "")),
         "layout": args.layout,

@@ -30,7 +30,6 @@ may still be compiling on the same CPUs, which slows the host side of the traini
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import shutil
@@ -143,16 +142,11 @@ def main() -> None:
     }
     workers.run_workers(commands, args.out, args.timeout)
     shutil.rmtree(scratch, ignore_errors=True)
-    import jax
-
-    from benchmarks.report import git_commit
+    from benchmarks.report import run_header
 
     summary = {
         "suite": args.suite,
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "device": jax.devices()[0].device_kind,
-        "jax": jax.__version__,
-        "git_commit": git_commit(),
+        **run_header(),
         "wall_s": time.perf_counter() - started,
         "runs": [],
     }
