@@ -72,8 +72,11 @@ DEFAULT_METHODS = "ppo,fa,ei,dr,bi"
 class Bench:
     """Measures rows once per process (later suites reuse them) within an optional time budget."""
 
-    def __init__(self, sizes: Sizes, methods: list[str], brax: bool, time_budget: float | None):
+    def __init__(
+        self, sizes: Sizes, methods: list[str], brax: bool, time_budget: float | None, headline_ceiling: bool = True
+    ):
         self.sizes, self.methods, self.brax, self.time_budget = sizes, methods, brax, time_budget
+        self.headline_ceiling = headline_ceiling
         self.memo: dict[tuple, list[dict]] = {}
         self.start = time.perf_counter()
         self.rows: list[dict] = []  # the running suite's rows, in order
@@ -145,7 +148,8 @@ class Bench:
     # ---- suites: each measures (or reuses) its rows into self.rows ------------------
     def headline(self) -> None:
         env, n = self.sizes.env, self.sizes.num_envs
-        self.ceilings(env, n)
+        if self.headline_ceiling:
+            self.ceilings(env, n)
         self.brax_ppo(env, n)
         for method in self.methods:
             self.trainer(method, env, n)
@@ -216,6 +220,9 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, Sizes]:
         "e.g. bi:refilter=epoch (the row is named by the whole spec)",
     )
     parser.add_argument("--no-brax", action="store_true", help="skip Brax's PPO (the headline's reference row)")
+    parser.add_argument(
+        "--no-ceiling", action="store_true", help="headline: skip both ceiling rows (no ceiling ratios)"
+    )
     parser.add_argument("--env", help="task of the headline, envs and seeds suites")
     parser.add_argument("--num-envs", type=int, help="envs of the headline suite")
     parser.add_argument("--num-envs-list", help="envs suite: comma-separated env counts")
@@ -275,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
             methods.append(method)
         else:
             print(f"skipping method {method!r}: not in bippo_jax.config.METHOD_NAMES {METHOD_NAMES}")
-    bench = Bench(sizes, methods, not args.no_brax, args.time_budget)
+    bench = Bench(sizes, methods, not args.no_brax, args.time_budget, not args.no_ceiling)
     config = {**dataclasses.asdict(sizes), "methods": methods, "brax": bench.brax, "eta": ETA, "sigma": SIGMA}
     meta = report.metadata(config)
     os.makedirs(args.out, exist_ok=True)
