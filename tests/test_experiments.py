@@ -1,4 +1,4 @@
-"""The experiment driver's host logic (no training): suites, device order, reward lookup."""
+"""The experiment drivers: suites, device order, reward lookup, the floor, the sweep probe."""
 
 from __future__ import annotations
 
@@ -175,3 +175,36 @@ def test_floor_rejects_bad_arguments_by_name():
     ):
         with pytest.raises(SystemExit, match=name):
             floor.parse_args(argv)
+
+
+def test_sweep_probe_rejects_bad_arguments_by_name(capsys):
+    from experiments import sweep_probe
+
+    for argv, name in (
+        (["--task", "cartpole"], "--task"),
+        (["--seeds", "1,0"], "--seeds"),
+        (["--episodes", "0"], "--episodes"),
+        (["--etas", "0,x"], "--etas"),
+    ):
+        with pytest.raises(SystemExit):
+            sweep_probe.parse_args(argv)
+        assert name in capsys.readouterr().err
+    assert sweep_probe.main(["--tiny", "--method", "nope"]) == 2  # before anything compiles
+    assert "method" in capsys.readouterr().err
+
+
+def test_sweep_probe_predicts_a_program_from_its_timed_parts():
+    from experiments import sweep_probe
+    from experiments.sweep import CLEAN, program_overrides, settings_for
+
+    overrides = program_overrides("tiny", "inverted_pendulum", "bi", None, {})
+    settings = settings_for("bi", [0.0, 0.3], [1.0], clean=True)
+    assert settings == [(0.0, 1.0), (0.3, 1.0), CLEAN]
+    r = sweep_probe.probe(overrides, settings, num_seeds=1, updates=1, episodes=2)
+    config = make_config(overrides)
+    assert r["num_runs"] == 3 and r["num_updates"] == config.num_updates
+    assert 1 <= r["eval_steps"] <= config.episode_length and 1 <= r["execute_steps"] <= config.episode_length
+    p = r["predicted_s"]
+    assert p["train"] == pytest.approx(config.num_updates * r["train_s"])
+    assert p["evaluate"] == pytest.approx(r["num_evals"] * r["eval_s"] * config.episode_length / r["eval_steps"])
+    assert p["total"] == pytest.approx(p["train"] + p["evaluate"] + p["execute"]) and p["total"] > 0
