@@ -162,7 +162,8 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = parse_args(sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parse_args(argv)
     from bippo_jax.config import ConfigError, make_config
 
     overrides = program_overrides(args.layout, args.task, args.method, args.steps, {})
@@ -175,7 +176,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     updates = args.updates or config.eval_every
     from benchmarks.report import run_header
 
-    results = {**run_header(), "layout": args.layout, "probes": []}
+    command = " ".join(["python -m experiments.sweep_probe", *argv])
+    results = {**run_header(), "command": command, "layout": args.layout, "probes": []}
     for seeds in args.seed_counts:
         result = probe(overrides, settings, seeds, updates, args.episodes)
         results["probes"].append(result)
