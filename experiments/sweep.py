@@ -109,6 +109,18 @@ def program_overrides(layout: str, task: str, method: str, steps: int | None, ex
     return {**overrides, **extra}
 
 
+def grid_inputs(base_seed: int, settings: list[tuple[float, float]], num_seeds: int):
+    """A program's runs [(η, σ, seed)], setting-major, and its vmapped arguments (keys, etas, sigmas)."""
+    import jax
+    import jax.numpy as jnp
+
+    grid = [(eta, sigma, seed) for (eta, sigma) in settings for seed in range(num_seeds)]
+    keys = jnp.stack([jax.random.PRNGKey(base_seed + seed) for _, _, seed in grid])
+    etas = jnp.asarray([g[0] for g in grid], jnp.float32)
+    sigmas = jnp.asarray([g[1] for g in grid], jnp.float32)
+    return grid, (keys, etas, sigmas)
+
+
 def run_program(
     name: str,
     overrides: dict,
@@ -131,10 +143,7 @@ def run_program(
 
     config = make_config(overrides)
     protocol = make_protocol(config, num_episodes)
-    grid = [(eta, sigma, seed) for (eta, sigma) in settings for seed in range(num_seeds)]
-    keys = jnp.stack([jax.random.PRNGKey(config.seed + seed) for _, _, seed in grid])
-    etas = jnp.asarray([g[0] for g in grid], jnp.float32)
-    sigmas = jnp.asarray([g[1] for g in grid], jnp.float32)
+    grid, (keys, etas, sigmas) = grid_inputs(config.seed, settings, num_seeds)
     program = jax.jit(jax.vmap(protocol.run))
     start = time.perf_counter()
     compiled = program.lower(keys, etas, sigmas).compile()

@@ -36,7 +36,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from experiments.sweep import LAYOUTS, TASKS, parse_list, program_overrides, settings_for
+from experiments.sweep import LAYOUTS, TASKS, grid_inputs, parse_list, program_overrides, settings_for
 
 
 def _timed(fn, *args) -> tuple[Any, float, float]:
@@ -54,7 +54,6 @@ def _timed(fn, *args) -> tuple[Any, float, float]:
 def probe(overrides: dict, settings: list[tuple[float, float]], num_seeds: int, updates: int, episodes: int) -> dict:
     """Times the three parts of one sweep program over its grid; see the module docstring."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from bippo_jax.config import make_config
@@ -63,14 +62,10 @@ def probe(overrides: dict, settings: list[tuple[float, float]], num_seeds: int, 
     from bippo_jax.train import make_trainer
 
     config = make_config(overrides)
-    trainer = make_trainer(
-        dataclasses.replace(config, eval_every=0)
-    )  # evaluations are timed apart, as the protocol runs them
+    # The protocol's trainer: no evaluations of its own (they are timed apart, below).
+    trainer = make_trainer(dataclasses.replace(config, eval_every=0))
     env, agent = trainer.env, trainer.agent
-    grid = [(eta, sigma, seed) for (eta, sigma) in settings for seed in range(num_seeds)]
-    keys = jnp.stack([jax.random.PRNGKey(config.seed + seed) for _, _, seed in grid])
-    etas = jnp.asarray([g[0] for g in grid], jnp.float32)
-    sigmas = jnp.asarray([g[1] for g in grid], jnp.float32)
+    grid, (keys, etas, sigmas) = grid_inputs(config.seed, settings, num_seeds)
 
     state, init_compile_s, _ = _timed(jax.vmap(trainer.init), keys, etas, sigmas)
     state, train_compile_s, train_s = _timed(jax.vmap(lambda s: trainer.run(s, updates)[0]), state)
