@@ -232,6 +232,10 @@ class EpisodeMetrics(NamedTuple):
     # Beliefs only (BI-PPO; NaN for other methods), against the clean state s_t:
     belief_nll: jax.Array  # mean_t −log N(s_t | μ_t, Σ_t) / D
     belief_coverage: jax.Array  # fraction of (t, i) with |s_t,i − μ_t,i| ≤ 2 √Σ_t,ii
+    # median_t of the same per-step NLL: the mean is dominated by the few steps where the
+    # belief is far too confident (CPU Hopper runs: thousands per dimension, while a plotted
+    # episode sat near −3 for most steps)
+    belief_nll_median: jax.Array
 
 
 def belief_calibration(belief: Belief, clean: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -260,36 +264,40 @@ def run_episodes(
     failed episodes are not over-represented the way they are in the returns of training
     episodes that happen to finish within an update. ``deterministic`` acts with the policy
     mean. ``belief_stats`` (static) also scores the agent's belief against s_t, when its
-    state is a ``Belief``; it costs a Cholesky factorization per step and env.
+    state is a ``Belief``; it costs a Cholesky factorization per step and env, and keeps
+    every step's NLL ([episode_length, B]) for its median.
     """
     k_reset, k_steps = jax.random.split(key)
     carry = reset(env, agent, params, k_reset, num_envs, setting)
     with_beliefs = belief_stats and isinstance(carry.agent_state, Belief)
     zeros = jnp.zeros((num_envs,))
+    # Steps after an env's first episode ended (and those never run) stay NaN: the median skips them.
+    nll_steps = jnp.full((episode_length if with_beliefs else 0, num_envs), jnp.nan)
 
     step_keys = jax.random.split(k_steps, episode_length)
 
     def step(state):
-        t, carry, alive, sums = state
+        t, carry, alive, sums, nll_steps = state
         carry, (transition, _) = env_step(env, agent, params, norm, setting, carry, step_keys[t], deterministic)
         nll, coverage = zeros, zeros
         if with_beliefs:
             nll, coverage = jax.vmap(belief_calibration)(carry.agent_state, transition.inp.clean_obs)
+            nll_steps = nll_steps.at[t].set(jnp.where(alive > 0, nll, jnp.nan))
         increments = (transition.env_reward, jnp.ones_like(zeros), transition.imputation_sq_error, nll, coverage)
         sums = tuple(total + alive * x for total, x in zip(sums, increments, strict=True))
         alive = alive * (1.0 - (transition.termination + transition.truncation > 0))
-        return t + 1, carry, alive, sums
+        return t + 1, carry, alive, sums, nll_steps
 
     def running(state):
-        t, _, alive, _ = state
+        t, _, alive, _, _ = state
         return (t < episode_length) & jnp.any(alive > 0)
 
     # Stop once every first episode has ended: later steps would add alive·x = 0, so the
     # sums equal those of all episode_length steps, and failing policies (a hopper falls in
     # tens of steps) are evaluated in tens of steps. Under vmap the loop runs until the
     # last batch member is done.
-    init = (jnp.int32(0), carry, jnp.ones((num_envs,)), (zeros,) * 5)
-    _, _, _, sums = jax.lax.while_loop(running, step, init)
+    init = (jnp.int32(0), carry, jnp.ones((num_envs,)), (zeros,) * 5, nll_steps)
+    _, _, _, sums, nll_steps = jax.lax.while_loop(running, step, init)
     reward, length, sq_error, nll, coverage = sums
     per_step = lambda total: total / jnp.maximum(length, 1.0)  # noqa: E731
     missing = jnp.full((num_envs,), jnp.nan)
@@ -299,6 +307,7 @@ def run_episodes(
         imputation_mse=per_step(sq_error),
         belief_nll=per_step(nll) if with_beliefs else missing,
         belief_coverage=per_step(coverage) if with_beliefs else missing,
+        belief_nll_median=jnp.nanmedian(nll_steps, axis=0) if with_beliefs else missing,
     )
 
 

@@ -112,8 +112,13 @@ def run_brax(args: argparse.Namespace) -> dict:
         "num_eval_envs": args.num_eval_envs,
     }
 
+    start = time.perf_counter()
+
     def progress(step, metrics):
-        print(f"brax step {step:>11,}  eval reward {float(metrics['eval/episode_reward']):9.2f}", flush=True)
+        # The elapsed time shows Brax's warm-up: with evaluations it compiles its evaluator
+        # three times and its epoch twice before the steady state (ant_reference_v7/README.md).
+        reward = float(metrics["eval/episode_reward"])
+        print(f"brax step {step:>11,}  eval reward {reward:9.2f}  at {time.perf_counter() - start:6.1f} s", flush=True)
 
     result = brax_ppo.train(args.env, settings, run_evals=True, on_progress=progress)
     write_curve(f"{args.out}/brax_ppo_curve.csv", result.pop("curve_steps"), result.pop("curve_rewards"))

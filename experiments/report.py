@@ -5,7 +5,7 @@
 Writes into DIR:
   runs.csv        one row per run (task, method, η, σ, seed, best evaluation reward and its
                   step, the best parameters' 10-episode reward mean ± std, imputation MSE,
-                  belief NLL and ±2σ coverage, steps/s)
+                  belief NLL (mean and median over steps) and ±2σ coverage, steps/s)
   curves.csv      every evaluation during training (task, method, η, σ, seed, env_steps, reward)
   execution.csv   seconds per episode, one env: agent + env, and the agent alone
   fig2_<task>.png   episode reward per setting and method (the paper's Fig. 2)

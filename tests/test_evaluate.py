@@ -18,8 +18,8 @@ import pytest
 from bippo_jax.belief import Belief
 from bippo_jax.config import ConfigError, make_config
 from bippo_jax.evaluate import Snapshot, _keep_better, execute, make_protocol
-from bippo_jax.rollout import belief_calibration
-from bippo_jax.train import make_train
+from bippo_jax.rollout import belief_calibration, env_step, reset, run_episodes
+from bippo_jax.train import make_train, make_trainer
 
 ETAS, SIGMAS = (0.0, 0.5), (0.0, 1.0)
 NUM_EPISODES = 3
@@ -105,7 +105,48 @@ def test_clean_beliefs_are_exact_and_corrupted_ones_are_scored(result):
     # η = 0.5, σ = 1: the belief is off the clean state, scored with a finite NLL.
     assert np.all(e.imputation_mse[1] > 1e-4)
     assert np.all((e.belief_coverage[1] > 0.0) & (e.belief_coverage[1] <= 1.0))
-    assert np.all(np.isfinite(e.belief_nll))
+    assert np.all(np.isfinite(e.belief_nll)) and np.all(np.isfinite(e.belief_nll_median))
+
+
+def test_median_nll_is_the_median_over_the_first_episodes_steps(config):
+    """run_episodes' per-episode NLL median and mean against a reference: a scan over every
+    step, numpy's statistics over each env's first-episode steps only."""
+    trainer = make_trainer(config)
+    env, agent = trainer.env, trainer.agent
+    state = trainer.init(jax.random.PRNGKey(0), 0.5, 1.0)
+    # Untrained, with a slight push on the cart: the poles fall after 12 or 13 steps, so some
+    # envs' first episodes end while others run on (auto-reset steps must not count).
+    params = jax.tree.map(lambda x: x, state.params)
+    head = params["actor_critic"]["params"]["policy_head"]["Dense_1"]
+    head["bias"] = head["bias"] + 0.3
+    num_envs, length, key = 8, config.episode_length, jax.random.PRNGKey(11)
+    setting, norm = state.setting, state.norm
+    got = jax.jit(
+        lambda p, k: run_episodes(env, agent, p, norm, setting, k, num_envs, length, True, belief_stats=True)
+    )(params, key)
+
+    def reference(params, key):
+        k_reset, k_steps = jax.random.split(key)
+        carry = reset(env, agent, params, k_reset, num_envs, state.setting)
+
+        def step(loop, k):
+            carry, alive = loop
+            carry, (transition, _) = env_step(env, agent, params, state.norm, state.setting, carry, k, True)
+            nll, _ = jax.vmap(belief_calibration)(carry.agent_state, transition.inp.clean_obs)
+            done = transition.termination + transition.truncation > 0
+            return (carry, alive & ~done), (nll, alive)
+
+        _, per_step = jax.lax.scan(step, (carry, jnp.ones((num_envs,), bool)), jax.random.split(k_steps, length))
+        return per_step
+
+    nll, alive = map(np.asarray, jax.jit(reference)(params, key))
+    lengths = alive.sum(axis=0)
+    assert len(set(lengths.tolist())) > 1, f"every episode lasted {lengths[0]} steps: the check needs unequal ones"
+    np.testing.assert_array_equal(np.asarray(got.length), lengths)
+    for b in range(num_envs):
+        steps = nll[alive[:, b], b]
+        np.testing.assert_allclose(float(got.belief_nll_median[b]), np.median(steps), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(float(got.belief_nll[b]), np.mean(steps), rtol=1e-4, atol=1e-5)
 
 
 def test_belief_calibration_by_hand():
