@@ -232,9 +232,9 @@ class EpisodeMetrics(NamedTuple):
     # Beliefs only (BI-PPO; NaN for other methods), against the clean state s_t:
     belief_nll: jax.Array  # mean_t −log N(s_t | μ_t, Σ_t) / D
     belief_coverage: jax.Array  # fraction of (t, i) with |s_t,i − μ_t,i| ≤ 2 √Σ_t,ii
-    # median_t of the same per-step NLL: the mean is dominated by the few steps where the
-    # belief is far too confident (CPU Hopper runs: thousands per dimension, while a plotted
-    # episode sat near −3 for most steps)
+    # median_t of the same per-step NLL: the mean can be dominated by a few steps where the
+    # belief is far too confident (CPU Hopper runs had means in the thousands per dimension);
+    # the median shows the typical step
     belief_nll_median: jax.Array
 
 
