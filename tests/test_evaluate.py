@@ -127,11 +127,11 @@ def test_median_nll_is_the_median_over_the_first_episodes_steps(config):
 
     def reference(params, key):
         k_reset, k_steps = jax.random.split(key)
-        carry = reset(env, agent, params, k_reset, num_envs, state.setting)
+        carry = reset(env, agent, params, k_reset, num_envs, setting)
 
         def step(loop, k):
             carry, alive = loop
-            carry, (transition, _) = env_step(env, agent, params, state.norm, state.setting, carry, k, True)
+            carry, (transition, _) = env_step(env, agent, params, norm, setting, carry, k, True)
             nll, _ = jax.vmap(belief_calibration)(carry.agent_state, transition.inp.clean_obs)
             done = transition.termination + transition.truncation > 0
             return (carry, alive & ~done), (nll, alive)
