@@ -13,7 +13,9 @@ reward, the imputed state's precision and the execution time. Here:
 * ``make_protocol(config)`` is the whole protocol as one jitted program,
   ``Protocol.run(key, eta, sigma)``: training (the very updates of ``make_train``), the best
   parameters by evaluation return kept inside the program, and their execution. vmap it
-  over seeds and settings: one compile trains and evaluates a whole grid.
+  over seeds and settings: one compile trains and evaluates a whole grid. Its stages
+  (``init``, ``chunk``, ``finish``) make the same program a host loop over chunks of
+  ``eval_every`` updates, which can save its carry between chunks and resume from it.
 * ``time_execution`` measures seconds per episode for one environment (agent and env, and
   the agent alone over the episode's inputs: the paper's "model run time").
 * ``record_episode`` keeps one episode step by step (true state, observations, belief).
@@ -98,10 +100,41 @@ def _keep_better(best: Snapshot, candidate: Snapshot) -> Snapshot:
     return jax.tree.map(lambda new, old: jnp.where(better, new, old), candidate, best)
 
 
+class ProtocolCarry(NamedTuple):
+    """What the protocol carries from one chunk of training to the next."""
+
+    state: TrainState
+    best: Snapshot
+
+
+class ChunkRecord(NamedTuple):
+    """One chunk's trace: its updates' metrics and the evaluation after it."""
+
+    metrics: dict[str, jax.Array]  # each [updates in the chunk]
+    eval_return: jax.Array  # []
+    eval_update: jax.Array  # [] int32
+
+
 class Protocol(NamedTuple):
+    """The protocol as one program (``run``) and as its stages, for a host loop that can
+    stop between chunks and resume from a saved ``ProtocolCarry``:
+
+        carry = init(key, eta, sigma)
+        for i in range(num_chunks):
+            carry, record_i = chunk(carry, key, i)
+        result = finish(carry, key, records)     # records: the record_i stacked on axis 0
+
+    gives what ``run(key, eta, sigma)`` gives (the same updates and random stream). The stages
+    are pure and unjitted: vmap and jit them as ``run`` is (``chunk``'s index is shared).
+    """
+
     run: Callable[..., ProtocolResult]  # jitted (key, eta=None, sigma=None) -> ProtocolResult
     env: Any
     agent: Agent
+    num_chunks: int  # chunks of eval_every updates; finish trains the num_updates % eval_every left
+    init: Callable[..., ProtocolCarry]  # (key, eta=None, sigma=None) -> ProtocolCarry
+    chunk: Callable[..., tuple[ProtocolCarry, ChunkRecord]]  # (carry, key, index) -> (carry, record)
+    finish: Callable[..., ProtocolResult]  # (carry, key, records [num_chunks]) -> ProtocolResult
 
 
 def make_protocol(
@@ -131,9 +164,12 @@ def make_protocol(
     env, agent = trainer.env, trainer.agent
     num_chunks, rest = divmod(config.num_updates, config.eval_every)
 
-    def train_chunk(carry, key, num_updates: int):
-        state, best = carry
-        state, metrics = trainer.run(state, num_updates)
+    def eval_key(key, index):
+        # Chunk i's evaluation key, and the rest's (index num_chunks), whatever the loop that asks.
+        return jax.random.split(jax.random.fold_in(key, 2), num_chunks + 1)[index]
+
+    def train_chunk(carry: ProtocolCarry, key, num_updates: int) -> tuple[ProtocolCarry, ChunkRecord]:
+        state, metrics = trainer.run(carry.state, num_updates)
         score = evaluate(
             env,
             agent,
@@ -145,29 +181,43 @@ def make_protocol(
             config.episode_length,
             config.deterministic_eval,
         )
-        best = _keep_better(best, Snapshot(state.params, state.norm, score, state.update))
-        return (state, best), (metrics, score, state.update)
+        best = _keep_better(carry.best, Snapshot(state.params, state.norm, score, state.update))
+        return ProtocolCarry(state, best), ChunkRecord(metrics, score, state.update)
 
-    def protocol_fn(key: jax.Array, eta=None, sigma=None) -> ProtocolResult:
+    def init(key: jax.Array, eta=None, sigma=None) -> ProtocolCarry:
         state = trainer.init(key, eta, sigma)
-        best = Snapshot(state.params, state.norm, jnp.asarray(-jnp.inf, jnp.float32), state.update)
-        eval_keys = jax.random.split(jax.random.fold_in(key, 2), num_chunks + 1)
-        carry, (metrics, scores, updates) = jax.lax.scan(
-            lambda c, k: train_chunk(c, k, config.eval_every), (state, best), eval_keys[:num_chunks]
+        return ProtocolCarry(
+            state, Snapshot(state.params, state.norm, jnp.asarray(-jnp.inf, jnp.float32), state.update)
         )
-        metrics = {k: v.reshape((num_chunks * config.eval_every,)) for k, v in metrics.items()}
+
+    def chunk(carry: ProtocolCarry, key: jax.Array, index) -> tuple[ProtocolCarry, ChunkRecord]:
+        return train_chunk(carry, eval_key(key, index), config.eval_every)
+
+    def finish(carry: ProtocolCarry, key: jax.Array, records: ChunkRecord) -> ProtocolResult:
+        metrics = {k: v.reshape((num_chunks * config.eval_every,)) for k, v in records.metrics.items()}
+        scores, updates = records.eval_return, records.eval_update
         if rest:
-            carry, (tail, score, update) = train_chunk(carry, eval_keys[-1], rest)
-            metrics = {k: jnp.concatenate([metrics[k], tail[k]]) for k in metrics}
-            scores, updates = jnp.append(scores, score), jnp.append(updates, update)
-        state, best = carry
+            carry, tail = train_chunk(carry, eval_key(key, num_chunks), rest)
+            metrics = {k: jnp.concatenate([metrics[k], tail.metrics[k]]) for k in metrics}
+            scores, updates = jnp.append(scores, tail.eval_return), jnp.append(updates, tail.eval_update)
         k_execute = jax.random.fold_in(key, 1)
         episodes = execute(
-            env, agent, best.params, best.norm, state.setting, k_execute, num_episodes, config.episode_length
+            env,
+            agent,
+            carry.best.params,
+            carry.best.norm,
+            carry.state.setting,
+            k_execute,
+            num_episodes,
+            config.episode_length,
         )
-        return ProtocolResult(state, metrics, scores, updates, best, episodes)
+        return ProtocolResult(carry.state, metrics, scores, updates, carry.best, episodes)
 
-    return Protocol(run=jax.jit(protocol_fn), env=env, agent=agent)
+    def protocol_fn(key: jax.Array, eta=None, sigma=None) -> ProtocolResult:
+        carry, records = jax.lax.scan(lambda c, i: chunk(c, key, i), init(key, eta, sigma), jnp.arange(num_chunks))
+        return finish(carry, key, records)
+
+    return Protocol(jax.jit(protocol_fn), env, agent, num_chunks, init, chunk, finish)
 
 
 # ---- one episode, step by step; execution time ----------------------------------------------

@@ -32,6 +32,17 @@ them one at a time (``--priority``, default ``bi``, first once compiled) for uns
 timings. If that holds, more seeds in a program should cost little extra wall time
 (not measured yet).
 A program's result is written as soon as its grid is done, before its timings.
+
+A grid longer than one device call (10 minutes): ``--state DIR --pause-after S`` saves each
+program's whole state after every chunk of ``eval_every`` updates (``experiments.resumable``)
+and, after S seconds, starts no chunk it would not finish; the same command again resumes
+the paused programs and takes the finished ones' results from DIR. On the device, DIR under
+an ignored path of the checkout (or /tmp) survives between calls while the machine stays warm:
+
+    python -m experiments.sweep --tasks hopper --methods bi --state /tmp/sweep_state --pause-after 480 \
+        --timeout 560 --out /tmp/sweep --archive $OUT/sweep.tar.gz        # as often as it takes
+
+``run_s`` is then the device time of all calls together; ``compile_s`` the last call's.
 Writes into ``--out``: ``<task>_<method>.json`` per program (rows, curves, timings, config),
 then ``runs.csv``, ``curves.csv``, ``execution.csv``, ``summary.json`` and, through
 ``experiments.report``, the figures, ``table1.md`` and ``report.md``.
@@ -44,6 +55,8 @@ import contextlib
 import itertools
 import json
 import os
+import shutil
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -129,31 +142,42 @@ def run_program(
     num_episodes: int,
     save: Callable[[dict, dict | None], None],
     turn=contextlib.nullcontext,
-) -> None:
-    """Trains and evaluates one (task, method) grid in one program; ``turn()`` wraps the
-    device work. ``save(result, trace)`` is called as soon as the grid is done (the result
-    without timings), then again with the execution time and the BI episode trace, so a
-    time limit that cuts the second phase keeps the first."""
+    state_dir: str | None = None,
+    deadline: float | None = None,
+) -> bool:
+    """Trains and evaluates one (task, method) grid, one chunk of ``eval_every`` updates at a
+    time (``experiments.resumable``); ``turn()`` wraps the device work. ``save(result, trace)``
+    is called as soon as the grid is done (the result without timings), then again with the
+    execution time and the BI episode trace, so a time limit that cuts the second phase keeps
+    the first. With ``state_dir`` the grid's state is saved after every chunk and resumed
+    from; past ``deadline`` (a ``time.time()``) no chunk is started. Returns False if it
+    paused before the end."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from bippo_jax.config import make_config
     from bippo_jax.evaluate import make_protocol, record_episode, summarize, time_execution
+    from experiments import resumable
 
     config = make_config(overrides)
     protocol = make_protocol(config, num_episodes)
     grid, (keys, etas, sigmas) = grid_inputs(config.seed, settings, num_seeds)
-    program = jax.jit(jax.vmap(protocol.run))
-    start = time.perf_counter()
-    compiled = program.lower(keys, etas, sigmas).compile()
-    compile_s = time.perf_counter() - start
-    print(f"[{name}] compiled {len(grid)} runs in {compile_s:.1f} s", flush=True)
-    with turn():
-        start = time.perf_counter()
-        result = jax.block_until_ready(compiled(keys, etas, sigmas))
-        run_s = time.perf_counter() - start
-    result = jax.tree.map(np.asarray, result)
+    identity = dict(name=name, overrides=overrides, settings=settings, num_seeds=num_seeds, num_episodes=num_episodes)
+    outcome = resumable.run_grid(
+        protocol,
+        keys,
+        etas,
+        sigmas,
+        state_dir=state_dir,
+        identity=identity,
+        deadline=deadline,
+        turn=turn,
+        log=lambda message: print(f"[{name}] {message}", flush=True),
+    )
+    if outcome.result is None:
+        return False
+    result, compile_s, run_s = outcome.result, outcome.compile_s, outcome.run_s
     steps_per_run = config.num_updates * config.steps_per_update
     print(f"[{name}] trained and evaluated in {run_s:.1f} s", flush=True)
 
@@ -205,6 +229,11 @@ def run_program(
         protocol.env, protocol.agent, best.params, best.norm, setting, key, config.episode_length
     )
     save(out, {f: np.asarray(getattr(trace, f)) for f in trace._fields if f != "inputs"})
+    return True
+
+
+PAUSED = 3  # a worker's exit status when it paused before its deadline (its state is saved)
+RESULT_FILES = ("{}.json", "{}_episode.npz")  # what a finished program leaves in --out
 
 
 def worker(args: argparse.Namespace) -> None:
@@ -226,7 +255,8 @@ def worker(args: argparse.Namespace) -> None:
         turn = lambda: workers.device_turn(name, priority, args.scratch)  # noqa: E731
     else:
         turn = contextlib.nullcontext
-    run_program(
+    state_dir = os.path.join(args.state, name) if args.state else None
+    finished = run_program(
         name,
         spec["overrides"],
         [tuple(s) for s in spec["settings"]],
@@ -234,7 +264,38 @@ def worker(args: argparse.Namespace) -> None:
         spec["num_episodes"],
         save,
         turn=turn,
+        state_dir=state_dir,
+        deadline=args.deadline,
     )
+    if not finished:
+        sys.exit(PAUSED)
+    if state_dir:  # a later call of the same sweep takes these instead of running the program again
+        for pattern in RESULT_FILES:
+            source = os.path.join(args.out, pattern.format(name))
+            if os.path.exists(source):
+                shutil.copy(source, os.path.join(state_dir, pattern.format(name)))
+        with open(os.path.join(state_dir, "done.json"), "w") as f:
+            json.dump(spec, f, indent=2)
+
+
+def finished_earlier(state: str | None, spec: dict, out: str) -> bool:
+    """With ``--state``: if an earlier call finished this very program, copy its results into
+    ``out`` and say so."""
+    if not state:
+        return False
+    folder = os.path.join(state, spec["name"])
+    try:
+        with open(os.path.join(folder, "done.json")) as f:
+            done = json.load(f)
+    except FileNotFoundError:
+        return False
+    if json.dumps(done, sort_keys=True) != json.dumps(spec, sort_keys=True):
+        return False
+    for pattern in RESULT_FILES:
+        source = os.path.join(folder, pattern.format(spec["name"]))
+        if os.path.exists(source):
+            shutil.copy(source, os.path.join(out, pattern.format(spec["name"])))
+    return True
 
 
 def parse_list(text: str, kind=float) -> list:
@@ -261,12 +322,23 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--priority", default="bi", help="with --exclusive: methods that go first once compiled")
     parser.add_argument("--timeout", type=float, default=3600.0, help="seconds before unfinished workers are killed")
+    parser.add_argument(
+        "--state",
+        help="folder for each program's state, saved after every chunk of eval_every updates; "
+        "the same command with the same --state resumes unfinished programs and skips finished ones",
+    )
+    parser.add_argument(
+        "--pause-after",
+        type=float,
+        help="with --state: seconds after which no program starts a chunk it would not finish (it pauses)",
+    )
     parser.add_argument("--out", required=True)
     parser.add_argument("--archive", help="also write --out as this .tar.gz (the device returns at most 8 files)")
     parser.add_argument("--report", action="store_true", help="only redraw the report from --out's results")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--spec", help=argparse.SUPPRESS)
     parser.add_argument("--scratch", help=argparse.SUPPRESS)
+    parser.add_argument("--deadline", type=float, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
         worker(args)
@@ -278,13 +350,20 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.tiny:
         args.layout, args.tasks, args.seeds = "tiny", "inverted_pendulum", 1
+    if args.pause_after is not None and (not args.state or args.pause_after <= 0):
+        parser.error("--pause-after needs --state (where the paused programs' state goes) and a positive value")
     specs = plan(parser, args)
     os.makedirs(args.out, exist_ok=True)
     for spec in specs:  # an earlier call's result into the same folder must not pass for this one's
-        for suffix in (".json", "_episode.npz"):
-            path = os.path.join(args.out, spec["name"] + suffix)
+        for pattern in RESULT_FILES:
+            path = os.path.join(args.out, pattern.format(spec["name"]))
             if os.path.exists(path):
                 os.remove(path)
+    pending = [s for s in specs if not finished_earlier(args.state, s, args.out)]
+    for spec in specs:
+        if spec not in pending:
+            print(f"[{spec['name']}] finished in an earlier call: its results come from {args.state}", flush=True)
+    deadline = None if args.pause_after is None else time.time() + args.pause_after
     # Workers share the GPU: none may take most of its memory up front.
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     scratch = tempfile.mkdtemp(prefix="sweep-")
@@ -294,7 +373,9 @@ def main(argv: list[str] | None = None) -> None:
         + ["--priority", ",".join(f"{t}_{m}" for t in parse_list(args.tasks, str) for m in args.priority.split(","))]
         + ["--scratch", scratch]
         + (["--exclusive"] if args.exclusive else [])
-        for s in specs
+        + (["--state", args.state] if args.state else [])
+        + (["--deadline", repr(deadline)] if deadline is not None else [])
+        for s in pending
     }
     status = workers.run_workers(commands, args.out, args.timeout)
     write_summary(args, specs, status, time.perf_counter() - started)
@@ -364,7 +445,10 @@ def write_summary(args: argparse.Namespace, specs: list[dict], status: dict, wal
         if os.path.exists(path):
             summary["programs"].append({"name": spec["name"], "result": f"{spec['name']}.json"})
         else:
-            why = "killed at the timeout" if status.get(spec["name"]) is None else f"exit {status.get(spec['name'])}"
+            code = status.get(spec["name"])
+            why = {None: "killed at the timeout", PAUSED: "paused: run the same command again to resume"}.get(
+                code, f"exit {code}"
+            )
             summary["programs"].append({"name": spec["name"], "error": f"no result ({why}; see {spec['name']}.log)"})
     with open(os.path.join(args.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)

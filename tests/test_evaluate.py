@@ -76,6 +76,28 @@ def test_protocol_evaluates_after_every_chunk_and_keeps_the_first_best(result):
         assert out.best.update[i] == out.eval_updates[i, first_best]
 
 
+def test_a_grid_paused_and_resumed_gives_what_the_one_program_gives(protocol, result, tmp_path):
+    """experiments.resumable: the protocol's stages as a host loop, paused after chunk 1 of
+    2 (a deadline already past lets one chunk run: no pace is known before it), its carry
+    saved and restored, then finished: everything ``Protocol.run`` returns, the environments'
+    and beliefs' carry included."""
+    from experiments.resumable import GridStateError, run_grid
+
+    keys, out = result
+    args = (protocol, keys, jnp.asarray(ETAS), jnp.asarray(SIGMAS))
+    state_dir, identity = str(tmp_path / "grid"), {"program": "test", "runs": 2}
+    paused = run_grid(*args, state_dir=state_dir, identity=identity, deadline=0.0)
+    assert paused.result is None and (paused.chunks_done, paused.num_chunks) == (1, 2)
+    with pytest.raises(GridStateError, match="another program"):
+        run_grid(*args, state_dir=state_dir, identity={"program": "other", "runs": 2})
+    resumed = run_grid(*args, state_dir=state_dir, identity=identity)
+    assert resumed.chunks_done == 2 and resumed.run_s > 0
+    got, want = jax.tree_util.tree_leaves_with_path(resumed.result), jax.tree_util.tree_leaves_with_path(out)
+    assert [p for p, _ in got] == [p for p, _ in want]
+    for (path, a), (_, b) in zip(got, want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=jax.tree_util.keystr(path))
+
+
 def test_the_executed_episodes_are_those_of_the_kept_parameters(protocol, config, result):
     keys, out = result
     i = 1

@@ -1,0 +1,162 @@
+"""A protocol grid as a host loop over chunks, which can pause before a deadline and resume.
+
+A sweep program (one task and method, every run of its grid vmapped) can need longer than one
+device call allows (10 minutes), and a call cut by its time limit returns nothing.
+``run_grid`` runs ``make_protocol``'s stages as three compiled programs:
+
+    init   -> chunk, chunk, ..., chunk (``eval_every`` updates and an evaluation each) -> finish
+
+With a ``state_dir`` it saves the grid's whole carry after every chunk through
+``bippo_jax.checkpoint`` (atomic and checksummed: a process killed mid-save keeps the previous
+chunk's state). The carry holds the networks, the optimizer, the normalizer, the environments,
+the beliefs, the keys and the best snapshot so far, so a resumed grid trains exactly as an
+uninterrupted one. With a ``deadline`` it stops before a chunk that, at the pace of the last
+one, would end past it; the same call made again resumes from the saved chunk. On the device
+machine, files under an ignored path of the checkout outlive a call while the machine stays
+warm, so chained calls can finish a grid that no single call could.
+
+The saved state is identified by the program's spec (task, method, overrides, settings,
+seeds, episodes): a state saved for another spec is refused, never silently continued.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bippo_jax import checkpoint
+from bippo_jax.evaluate import ChunkRecord, Protocol, ProtocolResult
+
+
+class GridStateError(Exception):
+    """A saved grid state that does not belong to the program asked to resume it."""
+
+
+class GridRun(NamedTuple):
+    result: ProtocolResult | None  # numpy arrays [runs, ...]; None when paused before the end
+    compile_s: float  # this call's compile of the three programs
+    run_s: float  # device work over every call so far: the chunks and finish, saving excluded
+    chunks_done: int
+    num_chunks: int
+
+
+def _stack_records(records: ChunkRecord | None, new: ChunkRecord) -> ChunkRecord:
+    """Appends one chunk's record ([runs, ...]) on axis 1 of those so far ([runs, chunks, ...])."""
+    new = jax.tree.map(lambda x: np.asarray(x)[:, None], new)
+    if records is None:
+        return new
+    return jax.tree.map(lambda a, b: np.concatenate([a, b], axis=1), records, new)
+
+
+def _record_arrays(records: ChunkRecord) -> dict[str, np.ndarray]:
+    arrays = {f"metric.{k}": v for k, v in records.metrics.items()}
+    return arrays | {"eval_return": records.eval_return, "eval_update": records.eval_update}
+
+
+def _records_from(arrays: dict[str, np.ndarray]) -> ChunkRecord:
+    metrics = {k.removeprefix("metric."): v for k, v in arrays.items() if k.startswith("metric.")}
+    return ChunkRecord(metrics, arrays["eval_return"], arrays["eval_update"])
+
+
+def _same(a: Any, b: Any) -> bool:
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # tuples and lists alike
+
+
+def run_grid(
+    protocol: Protocol,
+    keys: jax.Array,
+    etas: jax.Array,
+    sigmas: jax.Array,
+    *,
+    state_dir: str | None = None,
+    identity: dict[str, Any] | None = None,
+    deadline: float | None = None,
+    turn: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext,
+    log: Callable[[str], None] = lambda message: None,
+) -> GridRun:
+    """``protocol`` vmapped over the runs (keys, etas, sigmas [runs]), chunk by chunk.
+
+    ``state_dir``: save the carry there after every chunk and resume from the latest saved
+    chunk (GridStateError if it was saved for another ``identity``). ``deadline``: a
+    ``time.time()`` after which no chunk (or the finish) is started if the last chunk's pace
+    says it would end later; the grid then returns with ``result=None``. ``turn()`` wraps the
+    device work (``experiments.workers.device_turn``).
+    """
+    init = jax.jit(jax.vmap(protocol.init))
+    chunk = jax.jit(jax.vmap(protocol.chunk, in_axes=(0, 0, None)))
+    finish = jax.jit(jax.vmap(protocol.finish))
+    num_chunks = protocol.num_chunks
+
+    start = time.perf_counter()
+    carry_shape = jax.eval_shape(init, keys, etas, sigmas)
+    index_shape = jax.ShapeDtypeStruct((), jnp.int32)
+    record_shape = jax.eval_shape(chunk, carry_shape, keys, index_shape)[1]
+    records_shape = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct((x.shape[0], num_chunks) + x.shape[1:], x.dtype), record_shape
+    )
+    saved = None
+    if state_dir and checkpoint.list_checkpoints(state_dir):  # refuse another program's state before compiling
+        saved = checkpoint.find(state_dir, "latest")
+        meta = checkpoint.read_meta(saved.path)["config"]
+        if not _same(meta.get("identity"), identity):
+            raise GridStateError(
+                f"{state_dir} holds the state of another program ({meta.get('identity')}), not of {identity}: "
+                "give another state folder or remove it"
+            )
+    compiled_init = init.lower(keys, etas, sigmas).compile() if saved is None else None  # resumed: not needed
+    compiled_chunk = chunk.lower(carry_shape, keys, index_shape).compile() if num_chunks else None
+    compiled_finish = finish.lower(carry_shape, keys, records_shape).compile()
+    compile_s = time.perf_counter() - start
+    log(f"compiled {keys.shape[0]} runs in {compile_s:.1f} s")
+
+    done, records, run_s, chunk_s = 0, None, 0.0, None
+    if saved is not None:
+        carry, arrays, _ = checkpoint.restore(saved.path, carry_shape)
+        done, run_s, chunk_s = meta["chunks_done"], meta["run_s"], meta["chunk_s"]
+        records = _records_from(arrays) if done else None
+        log(f"resumed from chunk {done} of {num_chunks} ({saved.path})")
+    else:
+        carry = compiled_init(keys, etas, sigmas)
+
+    def out_of_time() -> bool:
+        return deadline is not None and chunk_s is not None and time.time() + 1.2 * chunk_s > deadline
+
+    with turn():
+        for index in range(done, num_chunks):
+            if out_of_time():
+                log(f"paused after chunk {done} of {num_chunks}: the next would end past the deadline")
+                return GridRun(None, compile_s, run_s, done, num_chunks)
+            begin = time.perf_counter()
+            carry, record = compiled_chunk(carry, keys, jnp.int32(index))
+            records = _stack_records(records, jax.device_get(record))  # waits for the chunk
+            chunk_s = time.perf_counter() - begin
+            run_s += chunk_s
+            done = index + 1
+            log(f"chunk {done} of {num_chunks} in {chunk_s:.1f} s")
+            if state_dir:
+                checkpoint.save(
+                    state_dir,
+                    carry,
+                    update=int(np.asarray(carry.state.update)[0]),
+                    score=math.nan,
+                    config=dict(identity=identity, chunks_done=done, run_s=run_s, chunk_s=chunk_s),
+                    metrics=_record_arrays(records),
+                    keep=1,
+                )
+        if out_of_time():  # finish trains the rest of the updates and executes: about a chunk
+            log(f"paused after chunk {done} of {num_chunks}: the finish would end past the deadline")
+            return GridRun(None, compile_s, run_s, done, num_chunks)
+        if records is None:  # no full chunk (num_updates < eval_every): empty records
+            records = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), records_shape)
+        begin = time.perf_counter()
+        result = jax.device_get(compiled_finish(carry, keys, records))
+        run_s += time.perf_counter() - begin
+    return GridRun(result, compile_s, run_s, done, num_chunks)
