@@ -270,10 +270,7 @@ def worker(args: argparse.Namespace) -> None:
     if not finished:
         sys.exit(PAUSED)
     if state_dir:  # a later call of the same sweep takes these instead of running the program again
-        for pattern in RESULT_FILES:
-            source = os.path.join(args.out, pattern.format(name))
-            if os.path.exists(source):
-                shutil.copy(source, os.path.join(state_dir, pattern.format(name)))
+        copy_results(name, args.out, state_dir)
         with open(os.path.join(state_dir, "done.json"), "w") as f:
             json.dump(spec, f, indent=2)
 
@@ -291,11 +288,16 @@ def finished_earlier(state: str | None, spec: dict, out: str) -> bool:
         return False
     if json.dumps(done, sort_keys=True) != json.dumps(spec, sort_keys=True):
         return False
-    for pattern in RESULT_FILES:
-        source = os.path.join(folder, pattern.format(spec["name"]))
-        if os.path.exists(source):
-            shutil.copy(source, os.path.join(out, pattern.format(spec["name"])))
+    copy_results(spec["name"], folder, out)
     return True
+
+
+def copy_results(name: str, source: str, target: str) -> None:
+    """Copies the ``RESULT_FILES`` a finished program ``name`` left in ``source`` to ``target``."""
+    for pattern in RESULT_FILES:
+        path = os.path.join(source, pattern.format(name))
+        if os.path.exists(path):
+            shutil.copy(path, os.path.join(target, pattern.format(name)))
 
 
 def parse_list(text: str, kind=float) -> list:
