@@ -81,14 +81,17 @@ def run_grid(
     deadline: float | None = None,
     turn: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext,
     log: Callable[[str], None] = lambda message: None,
+    clock: Callable[[], float] = time.time,
 ) -> GridRun:
     """``protocol`` vmapped over the runs (keys, etas, sigmas [runs]), chunk by chunk.
 
     ``state_dir``: save the carry there after every chunk and resume from the latest saved
     chunk (GridStateError if it was saved for another ``identity``). ``deadline``: a
     ``time.time()`` after which no chunk (or the finish) is started if the last chunk's pace
-    says it would end later; the grid then returns with ``result=None``. ``turn()`` wraps the
-    device work (``experiments.workers.device_turn``).
+    says it would end later, and no first chunk once it has passed (a program that waited
+    for its turn past it runs nothing); the grid then returns with ``result=None``.
+    ``turn()`` wraps the device work (``experiments.workers.device_turn``); ``clock`` is
+    the time ``deadline`` is compared with.
     """
     init = jax.jit(jax.vmap(protocol.init))
     chunk = jax.jit(jax.vmap(protocol.chunk, in_axes=(0, 0, None)))
@@ -127,7 +130,11 @@ def run_grid(
         carry = compiled_init(keys, etas, sigmas)
 
     def out_of_time() -> bool:
-        return deadline is not None and chunk_s is not None and time.time() + 1.2 * chunk_s > deadline
+        if deadline is None:
+            return False
+        # Before the first chunk its length is unknown (0 here): it starts unless the
+        # deadline has passed.
+        return clock() + 1.2 * (chunk_s or 0.0) > deadline
 
     with turn():
         for index in range(done, num_chunks):

@@ -78,15 +78,21 @@ def test_protocol_evaluates_after_every_chunk_and_keeps_the_first_best(result):
 
 def test_a_grid_paused_and_resumed_gives_what_the_one_program_gives(protocol, result, tmp_path):
     """experiments.resumable: the protocol's stages as a host loop, paused after chunk 1 of
-    2 (a deadline already past lets one chunk run: no pace is known before it), its carry
-    saved and restored, then finished: everything ``Protocol.run`` returns, the environments'
-    and beliefs' carry included."""
+    2 (the clock passes the deadline during chunk 1), its carry saved and restored, then
+    finished: everything ``Protocol.run`` returns, the environments' and beliefs' carry
+    included."""
     from experiments.resumable import GridStateError, run_grid
 
     keys, out = result
     args = (protocol, keys, jnp.asarray(ETAS), jnp.asarray(SIGMAS))
     state_dir, identity = str(tmp_path / "grid"), {"program": "test", "runs": 2}
-    paused = run_grid(*args, state_dir=state_dir, identity=identity, deadline=0.0)
+    now = [0.0]
+
+    def log(message: str) -> None:
+        if message.startswith("chunk 1 of"):
+            now[0] = 2.0  # past the deadline below
+
+    paused = run_grid(*args, state_dir=state_dir, identity=identity, deadline=1.0, clock=lambda: now[0], log=log)
     assert paused.result is None and (paused.chunks_done, paused.num_chunks) == (1, 2)
     with pytest.raises(GridStateError, match="another program"):
         run_grid(*args, state_dir=state_dir, identity={"program": "other", "runs": 2})
