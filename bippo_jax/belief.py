@@ -65,6 +65,18 @@ def symmetrize(matrix: jax.Array) -> jax.Array:
     return 0.5 * (matrix + matrix.T)
 
 
+def precise_matmul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """a @ b with float32 inputs kept whole: every product of the filter goes through here.
+
+    On GPUs with tensor cores XLA's default float32 dot rounds its inputs to TF32 (a 10-bit
+    mantissa, ~5e-4 relative). The update's Σ̃ − WᵀW cancels: an observed component's
+    posterior variance is ~σ_ε² where the prior's is Σ̃_ii, and with small noise (σ = 0.1,
+    a ratio ~1e-4) TF32's error in WᵀW exceeds the posterior. Σ_t then went indefinite and
+    every belief log-likelihood NaN on an H100 (2026-12-16, the Hopper sweep).
+    """
+    return jnp.matmul(a, b, precision=jax.lax.Precision.HIGHEST)
+
+
 def _observed_system(cov: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
     """S = M cov M + (I − M) + jitter·M, and the float mask m (1 = observed)."""
     m = mask.astype(cov.dtype)
@@ -85,7 +97,7 @@ def _log_density(chol: jax.Array, residual: jax.Array, m: jax.Array) -> jax.Arra
 def _log_density_whitened(chol: jax.Array, whitened: jax.Array, m: jax.Array) -> jax.Array:
     """``_log_density`` given z = L⁻¹ r: −½ (zᵀ z + log det S + n log 2π)."""
     log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)) * m)
-    return -0.5 * (whitened @ whitened + log_det + jnp.sum(m) * jnp.log(2.0 * jnp.pi))
+    return -0.5 * (precise_matmul(whitened, whitened) + log_det + jnp.sum(m) * jnp.log(2.0 * jnp.pi))
 
 
 def condition(mean, cov, obs, mask, noise_cov):
@@ -105,8 +117,8 @@ def _condition(mean, cov, obs, mask, noise_cov):
     # F (x − μ̃) = Wᵀ z and F Σ̃ = Σ̃ M L⁻ᵀ L⁻¹ M Σ̃ = Wᵀ W.
     solved = solve_triangular(chol, jnp.concatenate([m[:, None] * cov, innovation[:, None]], axis=1), lower=True)
     whitened_cov, whitened = solved[:, :-1], solved[:, -1]
-    new_mean = mean + whitened_cov.T @ whitened
-    new_cov = symmetrize(cov - whitened_cov.T @ whitened_cov)
+    new_mean = mean + precise_matmul(whitened_cov.T, whitened)
+    new_cov = symmetrize(cov - precise_matmul(whitened_cov.T, whitened_cov))
     return new_mean, new_cov, _log_density_whitened(chol, whitened, m)
 
 
@@ -121,9 +133,12 @@ def condition_joseph(mean, cov, obs, mask, noise_cov):
         innovation = m * (obs - mean)
         # F = Σ̃ M S⁻¹ M; S⁻¹ M Σ̃ is one Cholesky solve with D right-hand sides.
         gain = (m[:, None] * cho_solve((chol, True), m[:, None] * cov)).T
-        new_mean = mean + gain @ innovation
+        new_mean = mean + precise_matmul(gain, innovation)
         residual = jnp.eye(mean.shape[-1], dtype=cov.dtype) - gain
-        new_cov = symmetrize(residual @ cov @ residual.T + gain @ noise_cov @ gain.T)
+        new_cov = symmetrize(
+            precise_matmul(precise_matmul(residual, cov), residual.T)
+            + precise_matmul(precise_matmul(gain, noise_cov), gain.T)
+        )
         return new_mean, new_cov, _log_density(chol, innovation, m)
 
 

@@ -8,6 +8,7 @@ LinearGaussianStateSpaceModel for whole-step masks.
 from __future__ import annotations
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -169,6 +170,59 @@ def test_no_nan_with_large_scale_differences_float32(form):
     )
     assert np.all(np.isfinite(new_mean)) and np.all(np.isfinite(new_cov))
     assert np.min(np.linalg.eigvalsh(np.asarray(new_cov, np.float64))) > -1e-6
+
+
+def dot_products(fn, *args) -> list[tuple]:
+    """(precision, output shape) of every dot_general in ``fn``'s jaxpr, nested ones included."""
+    found = []
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                found.append((eqn.params["precision"], eqn.outvars[0].aval.shape))
+            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                walk(sub)
+
+    walk(jax.make_jaxpr(fn)(*args).jaxpr)
+    return found
+
+
+HIGHEST = (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)
+
+
+@pytest.mark.parametrize("form", KALMAN_FORMS)
+def test_every_product_of_the_filter_asks_for_full_float32_precision(form):
+    """On a GPU a dot of default precision rounds float32 inputs to TF32, which made the
+    posterior Σ indefinite (Σ̃ − WᵀW cancels); this runs on the CPU, where the rounding
+    does not happen, so the request itself is what is checked."""
+    rng = np.random.default_rng(0)
+    mean, cov, obs, mask, noise_cov = random_case(rng, MASKS["some_missing"])
+    args = [jnp.asarray(x, jnp.float32) for x in (mean, cov, obs)] + [jnp.asarray(mask, bool)]
+    noise = jnp.asarray(noise_cov, jnp.float32)
+    products = dot_products(lambda *a: condition_in_form(form, *a), *args, noise)
+    products += dot_products(masked_log_likelihood, args[2], args[3], args[0], args[1])
+    assert products and all(p == HIGHEST for p, _ in products), products
+
+
+def test_bi_forms_its_covariances_at_full_float32_precision():
+    """Σ̃ = L Lᵀ and the update's products in a whole BI step ask for HIGHEST precision
+    (every D×D product; the networks' own layers may round)."""
+    from bippo_jax.config import make_config
+    from bippo_jax.methods import StepInput
+    from bippo_jax.train import make_agent
+
+    agent = make_agent(make_config({"method": "bi"}), D, 2)
+    params = agent.init(jax.random.PRNGKey(0))
+    inp = StepInput(
+        obs=jnp.ones(D),
+        mask=jnp.asarray(MASKS["some_missing"], bool),
+        clean_obs=jnp.zeros(D),
+        prev_action=jnp.zeros(2),
+        is_first=jnp.asarray(False),
+    )
+    step = lambda p, s: agent.step(p, s, inp, jnp.full(D, 1e-4))  # noqa: E731
+    square = [p for p, shape in dot_products(step, params, agent.initial_state(params)) if shape == (D, D)]
+    assert len(square) >= 2 and all(p == HIGHEST for p in square), square
 
 
 # ---- the sequential form: D scalar updates, Σε diagonal ----------------------------------

@@ -25,7 +25,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from bippo_jax.belief import condition
+from bippo_jax.belief import condition, precise_matmul
 from bippo_jax.methods.base import Imputation, StepInput
 from bippo_jax.networks import InitialBelief
 
@@ -49,7 +49,7 @@ class BayesianImputer:
             raise ValueError("method 'bmi' draws imputations and needs StepInput.key")
         obs_dim = inp.obs.shape[-1]
         mean, chol = InitialBelief(obs_dim=obs_dim).apply(params["model"])
-        cov = chol @ chol.T
+        cov = precise_matmul(chol, chol.T)
         noise_cov = jnp.diag(noise_var)
         cond_mean, cond_cov, log_lik = condition(mean, cov, inp.obs, inp.mask, noise_cov)
         cond_mean, cond_cov = jax.lax.stop_gradient((cond_mean, cond_cov))
@@ -58,7 +58,7 @@ class BayesianImputer:
         jitter = 1e-6 * jnp.eye(obs_dim, dtype=cov.dtype)
         factor = jnp.linalg.cholesky(cond_cov + jitter)
         normals = jax.random.normal(inp.key, (self.num_imputations, obs_dim), cov.dtype)
-        draws = cond_mean + normals @ factor.T
+        draws = cond_mean + precise_matmul(normals, factor.T)
         imputations = jnp.where(inp.mask, inp.obs, draws)
         imputed = jnp.where(inp.mask, inp.obs, cond_mean)
         empty = jnp.zeros((0,), cov.dtype)

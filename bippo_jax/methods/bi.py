@@ -32,7 +32,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from bippo_jax import normalization
-from bippo_jax.belief import Belief, filter_step, log_likelihood_in_form, predict_prior, symmetrize
+from bippo_jax.belief import (
+    Belief,
+    filter_step,
+    log_likelihood_in_form,
+    precise_matmul,
+    predict_prior,
+    symmetrize,
+)
 from bippo_jax.methods.base import Imputation, StepInput
 from bippo_jax.networks import InitialBelief, Torso, TransitionHead
 
@@ -104,13 +111,14 @@ class BeliefImputer:
             if self.predict_covariance == "model":
                 # The paper: b̃_{t+1} = T(· | E[s_t], a_t); Σ_t is not propagated.
                 _, (next_mean, chol) = transition_fn(belief.mean)
-                return Belief(next_mean, chol @ chol.T)
+                return Belief(next_mean, precise_matmul(chol, chol.T))
             # An extended Kalman filter's predict: Σ̃ = J Σ Jᵀ + f^Σ, J = ∂f^μ/∂μ at μ_t.
             jacobian, (next_mean, chol) = jax.jacfwd(transition_fn, has_aux=True)(belief.mean)
-            return Belief(next_mean, symmetrize(jacobian @ belief.cov @ jacobian.T + chol @ chol.T))
+            propagated = precise_matmul(precise_matmul(jacobian, belief.cov), jacobian.T)
+            return Belief(next_mean, symmetrize(propagated + precise_matmul(chol, chol.T)))
 
         init_mean, init_chol = initial_module.apply(params["initial"])
-        return predict, Belief(init_mean, init_chol @ init_chol.T)
+        return predict, Belief(init_mean, precise_matmul(init_chol, init_chol.T))
 
     def _imputation(self, posterior: Belief, log_lik) -> Imputation:
         shown = jax.lax.stop_gradient(posterior)
