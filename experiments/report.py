@@ -296,6 +296,11 @@ def _short_table(summary: dict, programs: list[dict], rows: list[dict]) -> list[
             f"{p['name']:<34}{p['num_runs']:>5}{p['compile_s']:>10.0f}{p['run_s']:>8.0f}"
             f"{p['steps_per_s_total']:>11,.0f}{reward:>14.1f}{mse:>8.3f}"
         )
+    for p in programs:
+        broken = [r for r in rows if (r["task"], r["method"]) == (p["task"], p["method"]) and not r.get("finite", True)]
+        if broken:
+            count = f"{len(broken)} of {p['num_runs']} runs"
+            lines.append(f"{p['name']:<34} NOT FINITE: {count} (runs.csv's finite column)")
     for entry in summary.get("programs", []):
         if "error" in entry:
             lines.append(f"{entry['name']:<34} {entry['error']}")

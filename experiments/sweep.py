@@ -191,8 +191,10 @@ def run_program(
             final_eval_reward=float(result.eval_returns[i, -1]),
             **summarize(episodes),
             steps_per_s_per_run=steps_per_run / run_s,
-            finite=bool(np.all(np.isfinite(result.eval_returns[i]))),
         )
+        row["finite"] = run_is_finite(result.eval_returns[i], row)
+        if not row["finite"]:
+            print(f"[{name}] WARNING: η={eta:g} σ={sigma:g} seed {seed}: a non-finite result ({row})", flush=True)
         rows.append(row)
         for update, reward in zip(result.eval_updates[i], result.eval_returns[i], strict=True):
             curves.append(
@@ -230,6 +232,19 @@ def run_program(
     )
     save(out, {f: np.asarray(getattr(trace, f)) for f in trace._fields if f != "inputs"})
     return True
+
+
+def run_is_finite(eval_returns, row: dict) -> bool:
+    """Whether a run's evaluations and executed episodes are all finite numbers: the reward
+    and imputation MSE always, the belief's NLL (mean, median) where it has a belief. A
+    method without one reports NaN calibration columns as "not measured", and its coverage
+    is NaN too, while a belief's coverage (a fraction of components) is always a number."""
+    import numpy as np
+
+    keys = ["reward_mean", "imputation_mse_mean"]
+    if not np.isnan(row["belief_coverage"]):
+        keys += ["belief_nll", "belief_nll_median", "belief_coverage"]
+    return bool(np.all(np.isfinite(eval_returns)) and all(np.isfinite(row[k]) for k in keys))
 
 
 PAUSED = 3  # a worker's exit status when it paused before its deadline (its state is saved)

@@ -142,6 +142,38 @@ def test_report_writes_tables_and_figures_from_program_results(tmp_path):
     text = (tmp_path / "report.md").read_text()
     assert "| hopper | bi > fa | 30.0 vs 20.0 | yes |" in text
     assert "| hopper | bi | 0.3 | 1 | 0.500 | 0.100 |" in text and "| hopper | fa | 0.3 | 1 | — (not measured)" in text
+    assert "NOT FINITE" not in text
+
+
+def test_a_run_with_a_nan_belief_likelihood_is_not_finite_and_the_report_says_so(tmp_path):
+    from experiments import report, sweep
+
+    calibrated = dict(belief_nll=-1.5, belief_nll_median=-2.0, belief_coverage=0.9)
+    no_belief = dict(belief_nll=np.nan, belief_nll_median=np.nan, belief_coverage=np.nan)
+    returns = np.array([10.0, 20.0])
+    assert sweep.run_is_finite(returns, _row("hopper", "bi", 0.3, 1.0, 0, 30.0) | calibrated)
+    assert sweep.run_is_finite(returns, _row("hopper", "ei", 0.3, 1.0, 0, 30.0) | no_belief)
+    nan_nll = _row("hopper", "bi", 0.3, 1.0, 1, 30.0) | calibrated | dict(belief_nll=np.nan)
+    assert not sweep.run_is_finite(returns, nan_nll)
+    assert not sweep.run_is_finite(np.array([10.0, np.nan]), _row("hopper", "ei", 0.3, 1.0, 0, 30.0) | no_belief)
+    rows = [_row("hopper", "bi", 0.3, 1.0, 0, 30.0) | calibrated | dict(finite=True), nan_nll | dict(finite=False)]
+    program = dict(
+        name="hopper_bi",
+        task="hopper",
+        method="bi",
+        num_runs=2,
+        compile_s=1.0,
+        run_s=2.0,
+        steps_per_s_total=10.0,
+        steps_per_run=1000,
+        config=make_config({}).to_dict(),
+        execution=dict(task="hopper", method="bi", eta=0.3, sigma=1.0),
+        rows=rows,
+        curves=[],
+    )
+    (tmp_path / "hopper_bi.json").write_text(json.dumps(program))
+    report.write_all(str(tmp_path))
+    assert "hopper_bi                          NOT FINITE: 1 of 2 runs" in (tmp_path / "report.md").read_text()
 
 
 def test_floor_counts_the_first_episode_and_noise_shortens_it():
