@@ -115,27 +115,32 @@ def test_orderings_check_the_papers_pairs_over_corrupted_settings_only():
     assert claims == {"bi > fa": False, "bi > bmi": True, "bmi > fa": False}
 
 
+def _write_program(folder, task: str, method: str, rows: list[dict], timing: dict | None = None) -> None:
+    """A program's result JSON as a sweep worker writes it, with made-up timings."""
+    program = dict(
+        name=f"{task}_{method}",
+        task=task,
+        method=method,
+        num_runs=len(rows),
+        compile_s=1.0,
+        run_s=2.0,
+        steps_per_s_total=10.0,
+        steps_per_run=1000,
+        config=make_config({}).to_dict(),
+        execution=dict(task=task, method=method, eta=0.3, sigma=1.0) | (timing or {}),
+        rows=rows,
+        curves=[],
+    )
+    (folder / f"{task}_{method}.json").write_text(json.dumps(program))
+
+
 def test_report_writes_tables_and_figures_from_program_results(tmp_path):
     from experiments import report
 
     rows = [_row("hopper", m, e, s, 0, r) for m, r in (("bi", 30.0), ("fa", 20.0)) for e in (0.0, 0.3) for s in (1.0,)]
     for method in ("bi", "fa"):
-        program = dict(
-            name=f"hopper_{method}",
-            task="hopper",
-            method=method,
-            num_runs=2,
-            compile_s=1.0,
-            run_s=2.0,
-            steps_per_s_total=10.0,
-            steps_per_run=1000,
-            config=make_config({}).to_dict(),
-            execution=dict(task="hopper", method=method, eta=0.3, sigma=1.0)
-            | (dict(episode_s=0.5, model_s=0.1) if method == "bi" else {}),  # fa: cut before its timing
-            rows=[r for r in rows if r["method"] == method],
-            curves=[],
-        )
-        (tmp_path / f"hopper_{method}.json").write_text(json.dumps(program))
+        timing = dict(episode_s=0.5, model_s=0.1) if method == "bi" else {}  # fa: cut before its timing
+        _write_program(tmp_path, "hopper", method, [r for r in rows if r["method"] == method], timing)
     report.write_all(str(tmp_path))
     for name in ("runs.csv", "execution.csv", "fig2_hopper.png", "figB1_hopper.png", "report.md", "table.txt"):
         assert (tmp_path / name).stat().st_size > 0, name
@@ -157,21 +162,7 @@ def test_a_run_with_a_nan_belief_likelihood_is_not_finite_and_the_report_says_so
     assert not sweep.run_is_finite(returns, nan_nll)
     assert not sweep.run_is_finite(np.array([10.0, np.nan]), _row("hopper", "ei", 0.3, 1.0, 0, 30.0) | no_belief)
     rows = [_row("hopper", "bi", 0.3, 1.0, 0, 30.0) | calibrated | dict(finite=True), nan_nll | dict(finite=False)]
-    program = dict(
-        name="hopper_bi",
-        task="hopper",
-        method="bi",
-        num_runs=2,
-        compile_s=1.0,
-        run_s=2.0,
-        steps_per_s_total=10.0,
-        steps_per_run=1000,
-        config=make_config({}).to_dict(),
-        execution=dict(task="hopper", method="bi", eta=0.3, sigma=1.0),
-        rows=rows,
-        curves=[],
-    )
-    (tmp_path / "hopper_bi.json").write_text(json.dumps(program))
+    _write_program(tmp_path, "hopper", "bi", rows)
     report.write_all(str(tmp_path))
     assert "hopper_bi                          NOT FINITE: 1 of 2 runs" in (tmp_path / "report.md").read_text()
 
