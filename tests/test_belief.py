@@ -8,7 +8,6 @@ LinearGaussianStateSpaceModel for whole-step masks.
 from __future__ import annotations
 
 import jax
-import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -24,6 +23,7 @@ from bippo_jax.belief import (
     kalman_update,
     masked_log_likelihood,
 )
+from tests.jaxprs import equations
 
 D = 5
 
@@ -174,17 +174,11 @@ def test_no_nan_with_large_scale_differences_float32(form):
 
 def dot_products(fn, *args) -> list[tuple]:
     """(precision, output shape) of every dot_general in ``fn``'s jaxpr, nested ones included."""
-    found = []
-
-    def walk(jaxpr):
-        for eqn in jaxpr.eqns:
-            if eqn.primitive.name == "dot_general":
-                found.append((eqn.params["precision"], eqn.outvars[0].aval.shape))
-            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
-                walk(sub)
-
-    walk(jax.make_jaxpr(fn)(*args).jaxpr)
-    return found
+    return [
+        (eqn.params["precision"], eqn.outvars[0].aval.shape)
+        for eqn in equations(jax.make_jaxpr(fn)(*args).jaxpr)
+        if eqn.primitive.name == "dot_general"
+    ]
 
 
 HIGHEST = (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)

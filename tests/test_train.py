@@ -7,13 +7,13 @@ over (seed, η), with the paper's MAR mechanism.
 from __future__ import annotations
 
 import jax
-import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from bippo_jax.config import make_config
 from bippo_jax.train import make_train, metric_names
+from tests.jaxprs import equations
 
 ETAS = (0.0, 0.3)
 NUM_UPDATES = 30
@@ -106,11 +106,7 @@ def test_periodic_evaluation_runs_full_episodes_and_improves(trained):
 
 def _count_conds(jaxpr) -> int:
     """How many ``cond`` equations a jaxpr holds, in the jaxprs nested in its equations too."""
-    count = 0
-    for eqn in jaxpr.eqns:
-        count += eqn.primitive.name == "cond"
-        count += sum(_count_conds(sub) for sub in jax.extend.core.jaxprs_in_params(eqn.params))
-    return count
+    return sum(eqn.primitive.name == "cond" for eqn in equations(jaxpr))
 
 
 def test_vmapped_training_evaluates_only_when_due(config):
