@@ -287,6 +287,7 @@ def _short_table(summary: dict, programs: list[dict], rows: list[dict]) -> list[
         head,
         f"{'program':<34}{'runs':>5}{'compile s':>10}{'run s':>8}{'steps/s':>11}{'reward (η>0)':>14}{'mse':>8}",
     ]
+    not_finite = []
     for p in programs:
         mine = [r for r in rows if r["task"] == p["task"] and r["method"] == p["method"]]
         corrupted = [r for r in mine if r["eta"] > 0] or mine
@@ -296,11 +297,11 @@ def _short_table(summary: dict, programs: list[dict], rows: list[dict]) -> list[
             f"{p['name']:<34}{p['num_runs']:>5}{p['compile_s']:>10.0f}{p['run_s']:>8.0f}"
             f"{p['steps_per_s_total']:>11,.0f}{reward:>14.1f}{mse:>8.3f}"
         )
-    for p in programs:
-        broken = [r for r in rows if (r["task"], r["method"]) == (p["task"], p["method"]) and not r.get("finite", True)]
+        broken = sum(not r.get("finite", True) for r in mine)
         if broken:
-            count = f"{len(broken)} of {p['num_runs']} runs"
-            lines.append(f"{p['name']:<34} NOT FINITE: {count} (runs.csv's finite column)")
+            count = f"{broken} of {p['num_runs']} runs"
+            not_finite.append(f"{p['name']:<34} NOT FINITE: {count} (runs.csv's finite column)")
+    lines += not_finite
     for entry in summary.get("programs", []):
         if "error" in entry:
             lines.append(f"{entry['name']:<34} {entry['error']}")
