@@ -69,9 +69,11 @@ def load(out: str) -> tuple[dict, list[dict]]:
 def write_csv(path: str, rows: list[dict]) -> None:
     if not rows:
         return
-    fields = list(rows[0])
+    # Every key of every row, in first-seen order: programs written by different versions
+    # of the sweep (a column added since) share one CSV, their missing cells left empty.
+    fields = list(dict.fromkeys(key for row in rows for key in row))
     with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields)
+        writer = csv.DictWriter(f, fieldnames=fields, restval="")
         writer.writeheader()
         writer.writerows(rows)
 
