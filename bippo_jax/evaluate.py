@@ -334,6 +334,7 @@ def summarize(episodes: EpisodeMetrics) -> dict[str, float]:
         "belief_nll": float(np.mean(e.belief_nll)),
         "belief_nll_median": float(np.mean(e.belief_nll_median)),  # mean over episodes of each one's median
         "belief_coverage": float(np.mean(e.belief_coverage)),
+        "belief_nll_invalid": float(np.mean(e.belief_nll_invalid)),
     }
 
 
@@ -448,15 +449,15 @@ def parse_args(argv: Sequence[str]) -> tuple[str, dict[str, Any]]:
 def format_table(rows: Sequence[dict[str, Any]]) -> str:
     header = (
         "| eta | sigma | reward | imputation MSE | belief NLL (mean) | belief NLL (median) | inside ±2σ "
-        "| episode s | model s |"
+        "| steps without a density | episode s | model s |"
     )
-    lines = [header, "|" + "---|" * 9]
+    lines = [header, "|" + "---|" * 10]
     for r in rows:
         timing = [f"{r[k]:.3f}" if k in r else "" for k in ("episode_s", "model_s")]
         lines.append(
             f"| {r['eta']:g} | {r['sigma']:g} | {r['reward_mean']:.1f} ± {r['reward_std']:.1f} "
             f"| {r['imputation_mse_mean']:.4f} | {r['belief_nll']:.3f} | {r['belief_nll_median']:.3f} "
-            f"| {r['belief_coverage']:.3f} | " + " | ".join(timing) + " |"
+            f"| {r['belief_coverage']:.3f} | {r['belief_nll_invalid']:.4f} | " + " | ".join(timing) + " |"
         )
     return "\n".join(lines)
 

@@ -236,6 +236,11 @@ class EpisodeMetrics(NamedTuple):
     # belief is far too confident (CPU Hopper runs had means in the thousands per dimension);
     # the median shows the typical step
     belief_nll_median: jax.Array
+    # fraction of steps whose Σ_t is not numerically positive definite, so N(s_t | μ_t, Σ_t)
+    # has no finite density (a noiseless observation leaves Σ_t ≈ 0 on the observed block,
+    # which float32 rounding can tip below zero). The NLL's mean and median leave these steps
+    # out; 1 means no step had a density (the NLL is then NaN).
+    belief_nll_invalid: jax.Array
 
 
 def belief_calibration(belief: Belief, clean: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -279,12 +284,21 @@ def run_episodes(
     def step(state):
         t, carry, alive, sums, nll_steps = state
         carry, (transition, _) = env_step(env, agent, params, norm, setting, carry, step_keys[t], deterministic)
-        nll, coverage = zeros, zeros
+        nll, coverage, invalid = zeros, zeros, zeros
         if with_beliefs:
             nll, coverage = jax.vmap(belief_calibration)(carry.agent_state, transition.inp.clean_obs)
-            nll_steps = nll_steps.at[t].set(jnp.where(alive > 0, nll, jnp.nan))
-        increments = (transition.env_reward, jnp.ones_like(zeros), transition.imputation_sq_error, nll, coverage)
-        sums = tuple(total + alive * x for total, x in zip(sums, increments, strict=True))
+            has_density = jnp.isfinite(nll)
+            nll_steps = nll_steps.at[t].set(jnp.where((alive > 0) & has_density, nll, jnp.nan))
+            nll, invalid = jnp.where(has_density, nll, 0.0), (~has_density).astype(zeros.dtype)
+        increments = (
+            transition.env_reward,
+            jnp.ones_like(zeros),
+            transition.imputation_sq_error,
+            nll,
+            coverage,
+            invalid,
+        )
+        sums = accumulate_alive(sums, increments, alive)
         alive = alive * (1.0 - (transition.termination + transition.truncation > 0))
         return t + 1, carry, alive, sums, nll_steps
 
@@ -296,19 +310,31 @@ def run_episodes(
     # sums equal those of all episode_length steps, and failing policies (a hopper falls in
     # tens of steps) are evaluated in tens of steps. Under vmap the loop runs until the
     # last batch member is done.
-    init = (jnp.int32(0), carry, jnp.ones((num_envs,)), (zeros,) * 5, nll_steps)
+    init = (jnp.int32(0), carry, jnp.ones((num_envs,)), (zeros,) * 6, nll_steps)
     _, _, _, sums, nll_steps = jax.lax.while_loop(running, step, init)
-    reward, length, sq_error, nll, coverage = sums
+    reward, length, sq_error, nll, coverage, invalid = sums
     per_step = lambda total: total / jnp.maximum(length, 1.0)  # noqa: E731
+    scored = length - invalid  # the steps whose belief had a density
     missing = jnp.full((num_envs,), jnp.nan)
     return EpisodeMetrics(
         reward=reward,
         length=length,
         imputation_mse=per_step(sq_error),
-        belief_nll=per_step(nll) if with_beliefs else missing,
+        belief_nll=jnp.where(scored > 0, nll / jnp.maximum(scored, 1.0), jnp.nan) if with_beliefs else missing,
         belief_coverage=per_step(coverage) if with_beliefs else missing,
         belief_nll_median=jnp.nanmedian(nll_steps, axis=0) if with_beliefs else missing,
+        belief_nll_invalid=per_step(invalid) if with_beliefs else missing,
     )
+
+
+def accumulate_alive(sums: tuple, increments: tuple, alive: jax.Array) -> tuple:
+    """sums + increments where ``alive`` (> 0), sums unchanged elsewhere.
+
+    A selection, not ``alive · x``: an environment whose first episode has ended keeps
+    stepping (auto-reset) until the last one ends, and a NaN or inf it meets then
+    (0 · NaN = NaN) must not reach the episode it already finished.
+    """
+    return tuple(total + jnp.where(alive > 0, x, 0.0) for total, x in zip(sums, increments, strict=True))
 
 
 def evaluate(

@@ -238,12 +238,14 @@ def run_is_finite(eval_returns, row: dict) -> bool:
     """Whether a run's evaluations and executed episodes are all finite numbers: the reward
     and imputation MSE always, the belief's NLL (mean, median) where it has a belief. A
     method without one reports NaN calibration columns as "not measured", and its coverage
-    is NaN too, while a belief's coverage (a fraction of components) is always a number."""
+    is NaN too, while a belief's coverage (a fraction of components) is always a number.
+    Steps whose belief has no density are left out of the NLL and counted in
+    ``belief_nll_invalid``; the NLL is NaN, and the run not finite, only if no step had one."""
     import numpy as np
 
     keys = ["reward_mean", "imputation_mse_mean"]
     if not np.isnan(row["belief_coverage"]):
-        keys += ["belief_nll", "belief_nll_median", "belief_coverage"]
+        keys += ["belief_nll", "belief_nll_median", "belief_coverage", "belief_nll_invalid"]
     return bool(np.all(np.isfinite(eval_returns)) and all(np.isfinite(row[k]) for k in keys))
 
 

@@ -18,7 +18,7 @@ import pytest
 from bippo_jax.belief import Belief
 from bippo_jax.config import ConfigError, make_config
 from bippo_jax.evaluate import Snapshot, _keep_better, execute, make_protocol
-from bippo_jax.rollout import belief_calibration, env_step, reset, run_episodes
+from bippo_jax.rollout import accumulate_alive, belief_calibration, env_step, reset, run_episodes
 from bippo_jax.train import make_train, make_trainer
 
 ETAS, SIGMAS = (0.0, 0.5), (0.0, 1.0)
@@ -136,9 +136,21 @@ def test_clean_beliefs_are_exact_and_corrupted_ones_are_scored(result):
     assert np.all(np.isfinite(e.belief_nll)) and np.all(np.isfinite(e.belief_nll_median))
 
 
-def test_median_nll_is_the_median_over_the_first_episodes_steps(config):
+def _without_density_at_some_steps(belief, clean):
+    """belief_calibration, with the NLL NaN at about half the steps (a function of the
+    state, so the reference below meets the same ones): a stand-in for a covariance that
+    float32 rounding left indefinite."""
+    nll, coverage = belief_calibration(belief, clean)
+    return jnp.where(jnp.floor(jnp.sum(clean) * 1e3) % 2 == 0, jnp.nan, nll), coverage
+
+
+def test_median_nll_is_the_median_over_the_first_episodes_steps(config, monkeypatch):
     """run_episodes' per-episode NLL median and mean against a reference: a scan over every
-    step, numpy's statistics over each env's first-episode steps only."""
+    step, numpy's statistics over each env's first-episode steps only, leaving out and
+    counting the steps whose belief has no density."""
+    import bippo_jax.rollout
+
+    monkeypatch.setattr(bippo_jax.rollout, "belief_calibration", _without_density_at_some_steps)
     trainer = make_trainer(config)
     env, agent = trainer.env, trainer.agent
     state = trainer.init(jax.random.PRNGKey(0), 0.5, 1.0)
@@ -160,7 +172,7 @@ def test_median_nll_is_the_median_over_the_first_episodes_steps(config):
         def step(loop, k):
             carry, alive = loop
             carry, (transition, _) = env_step(env, agent, params, norm, setting, carry, k, True)
-            nll, _ = jax.vmap(belief_calibration)(carry.agent_state, transition.inp.clean_obs)
+            nll, _ = jax.vmap(_without_density_at_some_steps)(carry.agent_state, transition.inp.clean_obs)
             done = transition.termination + transition.truncation > 0
             return (carry, alive & ~done), (nll, alive)
 
@@ -171,10 +183,33 @@ def test_median_nll_is_the_median_over_the_first_episodes_steps(config):
     lengths = alive.sum(axis=0)
     assert len(set(lengths.tolist())) > 1, f"every episode lasted {lengths[0]} steps: the check needs unequal ones"
     np.testing.assert_array_equal(np.asarray(got.length), lengths)
+    without = ~np.isfinite(nll[alive])
+    assert 0 < without.mean() < 1, f"{without.mean():.0%} of the steps lack a density: the check needs a mix"
     for b in range(num_envs):
         steps = nll[alive[:, b], b]
-        np.testing.assert_allclose(float(got.belief_nll_median[b]), np.median(steps), rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(float(got.belief_nll[b]), np.mean(steps), rtol=1e-4, atol=1e-5)
+        scored = steps[np.isfinite(steps)]
+        np.testing.assert_allclose(float(got.belief_nll_median[b]), np.median(scored), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(float(got.belief_nll[b]), np.mean(scored), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(float(got.belief_nll_invalid[b]), np.mean(~np.isfinite(steps)), rtol=1e-6)
+
+
+def test_a_belief_without_a_density_gets_a_nan_likelihood_and_a_finite_coverage():
+    """Σ = diag(1, −1e-6), what float32 cancellation leaves of a noiselessly observed
+    component: no Gaussian density (run_episodes counts the step in belief_nll_invalid and
+    leaves it out of the NLL), yet the coverage reads the clipped variance as a number."""
+    belief = Belief(mean=jnp.zeros(2), cov=jnp.diag(jnp.array([1.0, -1e-6])))
+    nll, coverage = belief_calibration(belief, jnp.array([1.0, 0.0]))
+    assert np.isnan(float(nll))
+    assert float(coverage) == 1.0  # |1| <= 2·1, and |0| <= 2·√max(−1e-6, 0) = 0
+
+
+def test_steps_after_an_episode_ended_add_nothing_even_when_they_are_nan():
+    sums = (jnp.array([1.0, 2.0]), jnp.array([3.0, 4.0]))
+    increments = (jnp.array([jnp.nan, 10.0]), jnp.array([jnp.inf, 1.0]))
+    alive = jnp.array([0.0, 1.0])
+    got = accumulate_alive(sums, increments, alive)
+    np.testing.assert_array_equal(np.asarray(got[0]), [1.0, 12.0])
+    np.testing.assert_array_equal(np.asarray(got[1]), [3.0, 5.0])
 
 
 def test_belief_calibration_by_hand():

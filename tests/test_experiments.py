@@ -153,8 +153,8 @@ def test_report_writes_tables_and_figures_from_program_results(tmp_path):
 def test_a_run_with_a_nan_belief_likelihood_is_not_finite_and_the_report_says_so(tmp_path):
     from experiments import report, sweep
 
-    calibrated = dict(belief_nll=-1.5, belief_nll_median=-2.0, belief_coverage=0.9)
-    no_belief = dict(belief_nll=np.nan, belief_nll_median=np.nan, belief_coverage=np.nan)
+    calibrated = dict(belief_nll=-1.5, belief_nll_median=-2.0, belief_coverage=0.9, belief_nll_invalid=0.01)
+    no_belief = dict(belief_nll=np.nan, belief_nll_median=np.nan, belief_coverage=np.nan, belief_nll_invalid=np.nan)
     returns = np.array([10.0, 20.0])
     assert sweep.run_is_finite(returns, _row("hopper", "bi", 0.3, 1.0, 0, 30.0) | calibrated)
     assert sweep.run_is_finite(returns, _row("hopper", "ei", 0.3, 1.0, 0, 30.0) | no_belief)
