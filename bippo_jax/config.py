@@ -34,6 +34,7 @@ PRESETS = ("auto", "cpu", "paper", "gpu")
 POLICIES = ("gaussian", "tanh_gaussian")  # bippo_jax.policy.POLICIES (config imports no JAX)
 ACTIVATIONS = ("tanh", "swish")  # bippo_jax.networks.ACTIVATIONS
 REFILTER = ("minibatch", "epoch")
+ADVANTAGE_ESTIMATORS = ("gae", "brax")  # bippo_jax.losses.gae's estimator=
 PREDICT_COVARIANCE = ("model", "linearized")
 KALMAN_UPDATE = ("whitened", "joseph", "sequential")  # bippo_jax.belief.KALMAN_FORMS (config imports no JAX)
 
@@ -106,6 +107,10 @@ class Config:
         bootstrapped from V of the step after it, as Brax's PPO computes GAE within each
         unroll (5 steps on Ant); 0 = one segment over the whole rollout (Baselines, the
         paper). Must divide unroll_length.
+      advantage_estimator: the policy's advantage. ``gae``: Â_t = δ_t + γλ (1 − done_t) Â_{t+1}
+        (Schulman et al.; Baselines, the paper). ``brax``: Brax's PPO's r_t + γ (1 − term_t)
+        v_{t+1} − V_t with v = Â + V the value targets, i.e. δ_t + γ (1 − done_t) Â_{t+1}.
+        The value targets are GAE's either way.
       refilter: when the update recomputes the carried imputer states (BI's beliefs, EI's
         and FA's imputations) with the current model (Algorithm 1, line 14):
         ``minibatch``, every minibatch re-filters its sequences from their stored starts
@@ -183,6 +188,7 @@ class Config:
     normalize_observations: bool = True
     recompute_advantages: bool = False
     advantage_horizon: int = 0
+    advantage_estimator: str = "gae"
     refilter: str = "minibatch"
 
     total_steps: int = 100_000
@@ -442,6 +448,7 @@ def validate(config: Config) -> None:
     _choice("policy", c.policy, POLICIES)
     _choice("activation", c.activation, ACTIVATIONS)
     _choice("refilter", c.refilter, REFILTER)
+    _choice("advantage_estimator", c.advantage_estimator, ADVANTAGE_ESTIMATORS)
     _choice("predict_covariance", c.predict_covariance, PREDICT_COVARIANCE)
     _choice("kalman_update", c.kalman_update, KALMAN_UPDATE)
     _choice("backend", c.backend, BACKENDS)

@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from bippo_jax.config import ADVANTAGE_ESTIMATORS
+
 
 def gae(
     rewards: jax.Array,
@@ -19,6 +21,7 @@ def gae(
     gamma: float,
     gae_lambda: float,
     window: int | None = None,
+    estimator: str = "gae",
 ) -> tuple[jax.Array, jax.Array]:
     """Generalized advantage estimation over a time-major segment ([T, ...]).
 
@@ -29,16 +32,24 @@ def gae(
     last step of each window keeps its δ, bootstrapped from V_{t+1}, so Â_t sums δ only up
     to the end of t's window. This is how Brax's PPO computes advantages, within each
     unroll (5 steps on Ant), which leans on V more than one long segment. None = T.
+
+    ``estimator="brax"`` keeps the value targets v_t = Â_t + V_t but gives the policy Brax's
+    PPO advantage, r_t + γ (1 − term_t) v_{t+1} − V_t (zero where truncated; v_{t+1} = V_{t+1}
+    at a window's or the segment's end), which is δ_t + γ (1 − done_t) Â_{t+1}: GAE whose
+    first link has weight γ, not γλ (equal to GAE at λ = 1).
     Returns (advantages, value targets Â + V).
     """
+    if estimator not in ADVANTAGE_ESTIMATORS:
+        raise ValueError(f"unknown advantage estimator {estimator!r}; allowed: {', '.join(ADVANTAGE_ESTIMATORS)}")
     next_values = jnp.concatenate([values[1:], bootstrap_value[None]], axis=0)
     not_truncated = 1.0 - truncations
     not_terminated = 1.0 - terminations
     deltas = (rewards + gamma * not_terminated * next_values - values) * not_truncated
-    continues = gamma * gae_lambda * not_terminated * not_truncated
+    links = gamma * not_terminated * not_truncated  # γ (1 − done_t): how far Â_{t+1} reaches back
     if window is not None:
         steps = jnp.arange(rewards.shape[0]).reshape((-1,) + (1,) * (rewards.ndim - 1))
-        continues = continues * (steps % window != window - 1)
+        links = links * (steps % window != window - 1)
+    continues = gae_lambda * links
 
     def backward(acc, inputs):
         delta, cont = inputs
@@ -46,7 +57,11 @@ def gae(
         return acc, acc
 
     _, advantages = jax.lax.scan(backward, jnp.zeros_like(bootstrap_value), (deltas, continues), reverse=True)
-    return advantages, advantages + values
+    targets = advantages + values
+    if estimator == "brax":
+        following = jnp.concatenate([advantages[1:], jnp.zeros_like(bootstrap_value)[None]], axis=0)
+        return deltas + links * following, targets
+    return advantages, targets
 
 
 def normalize_advantages(advantages: jax.Array) -> jax.Array:

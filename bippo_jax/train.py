@@ -342,6 +342,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
                 config.gamma,
                 config.gae_lambda,
                 window=config.advantage_horizon or None,
+                estimator=config.advantage_estimator,
             )
 
         advantages, targets = advantages_and_targets(flat_time(transitions.value), bootstrap)

@@ -117,3 +117,44 @@ def test_each_term_is_clipped_on_its_own():
     np.testing.assert_allclose(clipped["m"], [1.0], rtol=1e-6)
     joint = {"w": jnp.array([0.3, 0.4]), "m": jnp.array([100.0])}
     np.testing.assert_allclose(losses.clip_each_by_global_norm([joint], 1.0)["w"], [0.003, 0.004], rtol=1e-4)
+
+
+def test_brax_advantage_hand_computed():
+    """Brax's PPO: Â_t = r_t + γ (1 − term_t) v_{t+1} − V_t, v = GAE's value targets."""
+    gamma, lam = 0.9, 0.5
+    rewards = jnp.array([[1.0], [2.0], [3.0], [4.0]])
+    values = jnp.array([[0.5], [1.0], [1.5], [2.0]])
+    terminations = jnp.array([[0.0], [1.0], [0.0], [0.0]])
+    truncations = jnp.array([[0.0], [0.0], [0.0], [1.0]])
+    args = (rewards, values, jnp.array([10.0]), terminations, truncations, gamma, lam)
+    adv, targets = losses.gae(*args, estimator="brax")
+    # GAE's targets (test above): v = [2.35, 2.0, 4.8, 2.0]
+    # step 3 truncated: 0; step 2: 3 + 0.9·v3 − 1.5 = 3.3 (v3 = V3 = 2: Â3 = 0)
+    # step 1 terminates: 2 − 1 = 1; step 0: 1 + 0.9·v1 − 0.5 = 1 + 1.8 − 0.5 = 2.3
+    np.testing.assert_allclose(adv[:, 0], [2.3, 1.0, 3.3, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(targets, losses.gae(*args)[1], rtol=1e-6)
+
+
+def test_brax_advantage_in_windows_bootstraps_each_window_from_the_next_value():
+    gamma, lam = 0.9, 0.5
+    rewards = jnp.array([[1.0], [2.0], [3.0], [4.0]])
+    values = jnp.array([[0.5], [1.0], [1.5], [2.0]])
+    none = jnp.zeros((4, 1))
+    adv, _ = losses.gae(rewards, values, jnp.array([10.0]), none, none, gamma, lam, window=2, estimator="brax")
+    # GAE in windows (above): Â = [2.4575, 2.35, 8.25, 11.0], so v = [2.9575, 3.35, 9.75, 13.0]
+    # step 3 (segment end): 4 + 0.9·10 − 2 = 11; step 2: 3 + 0.9·v3 − 1.5 = 13.2
+    # step 1 (window end, v_2 not reached): 2 + 0.9·V_2 − 1 = 2.35; step 0: 1 + 0.9·v1 − 0.5 = 3.515
+    np.testing.assert_allclose(adv[:, 0], [3.515, 2.35, 13.2, 11.0], rtol=1e-6)
+
+
+def test_brax_advantage_is_gae_at_lambda_one():
+    rng = np.random.default_rng(1)
+    steps, envs = 12, 3
+    rewards, values = (jnp.asarray(rng.normal(size=(steps, envs)), jnp.float32) for _ in range(2))
+    bootstrap = jnp.asarray(rng.normal(size=(envs,)), jnp.float32)
+    terminations = jnp.asarray(rng.uniform(size=(steps, envs)) < 0.2, jnp.float32)
+    truncations = jnp.asarray(rng.uniform(size=(steps, envs)) < 0.2, jnp.float32) * (1.0 - terminations)
+    args = (rewards, values, bootstrap, terminations, truncations, 0.97, 1.0)
+    np.testing.assert_allclose(
+        losses.gae(*args, window=4, estimator="brax")[0], losses.gae(*args, window=4)[0], rtol=1e-5, atol=1e-6
+    )
