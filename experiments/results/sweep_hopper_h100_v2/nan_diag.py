@@ -18,7 +18,8 @@ from bippo_jax.rollout import belief_calibration, env_step, reset
 from bippo_jax.train import make_trainer
 
 NUM_ENVS, LENGTH = 32, 200
-config = make_config({"env": "hopper", "method": "bi", "preset": "paper", "num_envs": 4, "unroll_length": 8, "seq_len": 8, "num_minibatches": 1})
+sizes = {"num_envs": 4, "unroll_length": 8, "seq_len": 8, "num_minibatches": 1}  # untrained: sizes only shape init
+config = make_config({"env": "hopper", "method": "bi", "preset": "paper"} | sizes)
 trainer = make_trainer(config)
 env, agent = trainer.env, trainer.agent
 
