@@ -34,6 +34,7 @@ PRESETS = ("auto", "cpu", "paper", "gpu")
 POLICIES = ("gaussian", "tanh_gaussian")  # bippo_jax.policy.POLICIES (config imports no JAX)
 ACTIVATIONS = ("tanh", "swish")  # bippo_jax.networks.ACTIVATIONS
 REFILTER = ("minibatch", "epoch")
+ACTOR_CRITIC_INITS = ("orthogonal", "lecun_uniform")  # bippo_jax.networks.INITS
 ADVANTAGE_ESTIMATORS = ("gae", "brax")  # bippo_jax.losses.gae's estimator=
 PREDICT_COVARIANCE = ("model", "linearized")
 KALMAN_UPDATE = ("whitened", "joseph", "sequential")  # bippo_jax.belief.KALMAN_FORMS (config imports no JAX)
@@ -89,6 +90,9 @@ class Config:
         output, the first included (paper: 2; Brax's Ant: 4 and 5).
       value_hidden_size: units of the value network's own layers (0 = hidden_size; Brax's
         Ant: 256, with hidden_size 32). activation: ``tanh`` (paper) or ``swish`` (Brax).
+      actor_critic_init: the policy's and value's kernels: ``orthogonal`` (Baselines' PPO:
+        gain √2, 0.01 on the policy's output, 1 on the value's) or ``lecun_uniform``
+        (Brax's networks, every layer alike). Biases start at 0 either way.
       model_hidden_size: units of BI's transition network and EI's predictor (0 =
         hidden_size); with a shared first layer it must equal hidden_size.
     PPO and the joint objective J = −L_policy + λv·L_value − λp·L_model
@@ -172,6 +176,7 @@ class Config:
     value_layers: int = 2
     value_hidden_size: int = 0
     activation: str = "tanh"
+    actor_critic_init: str = "orthogonal"
     model_hidden_size: int = 0
 
     learning_rate: float = 3e-4
@@ -447,6 +452,7 @@ def validate(config: Config) -> None:
     _choice("belief_features", c.belief_features, BELIEF_FEATURES)
     _choice("policy", c.policy, POLICIES)
     _choice("activation", c.activation, ACTIVATIONS)
+    _choice("actor_critic_init", c.actor_critic_init, ACTOR_CRITIC_INITS)
     _choice("refilter", c.refilter, REFILTER)
     _choice("advantage_estimator", c.advantage_estimator, ADVANTAGE_ESTIMATORS)
     _choice("predict_covariance", c.predict_covariance, PREDICT_COVARIANCE)

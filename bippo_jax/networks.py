@@ -26,8 +26,17 @@ from bippo_jax.policy import log_std_from_raw
 ACTIVATIONS = {"tanh": jnp.tanh, "swish": jax.nn.swish}  # config.ACTIVATIONS names these
 
 
-def _dense(features: int, scale: float, name: str | None = None) -> nn.Dense:
-    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(scale), name=name)
+INITS = ("orthogonal", "lecun_uniform")  # config.ACTOR_CRITIC_INITS names these
+
+
+def _dense(features: int, scale: float, init: str = "orthogonal") -> nn.Dense:
+    """A dense layer with zero biases and ``init`` kernels: ``orthogonal`` with gain ``scale``
+    (Baselines' PPO: √2 for hidden layers, 0.01 for the policy's output, 1 for the value's),
+    or ``lecun_uniform``, U(±√(3 / fan_in)) whatever the layer (Brax's networks; ``scale``
+    is ignored)."""
+    if init == "lecun_uniform":
+        return nn.Dense(features, kernel_init=nn.initializers.lecun_uniform())
+    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(scale))
 
 
 class Torso(nn.Module):
@@ -35,10 +44,11 @@ class Torso(nn.Module):
 
     hidden: int
     activation: str = "tanh"
+    weight_init: str = "orthogonal"
 
     @nn.compact
     def __call__(self, state: jax.Array) -> jax.Array:
-        return ACTIVATIONS[self.activation](_dense(self.hidden, np.sqrt(2.0))(state))
+        return ACTIVATIONS[self.activation](_dense(self.hidden, np.sqrt(2.0), self.weight_init)(state))
 
 
 class Head(nn.Module):
@@ -49,14 +59,15 @@ class Head(nn.Module):
     out_scale: float
     layers: int = 1
     activation: str = "tanh"
+    weight_init: str = "orthogonal"
 
     @nn.compact
     def __call__(self, feature: jax.Array, extra: jax.Array) -> jax.Array:
         act = ACTIVATIONS[self.activation]
         h = jnp.concatenate([feature, extra], -1)
         for _ in range(self.layers):
-            h = act(_dense(self.hidden, np.sqrt(2.0))(h))
-        return _dense(self.out, self.out_scale)(h)
+            h = act(_dense(self.hidden, np.sqrt(2.0), self.weight_init)(h))
+        return _dense(self.out, self.out_scale, self.weight_init)(h)
 
 
 def lower_triangular_indices(dim: int) -> np.ndarray:
@@ -92,7 +103,8 @@ class ActorCritic(nn.Module):
     the value network's own layers (0 = ``hidden``). ``policy`` (see ``bippo_jax.policy``):
     ``gaussian`` has a state-independent log standard deviation parameter (as in PPO's
     reference implementation), initialized to ``init_log_std``; ``tanh_gaussian`` has the
-    policy head output it too (Brax's PPO).
+    policy head output it too (Brax's PPO). ``weight_init``: the kernels' initializer (``_dense``):
+    ``orthogonal`` (Baselines' gains) or ``lecun_uniform`` (Brax's).
     """
 
     action_dim: int
@@ -104,16 +116,18 @@ class ActorCritic(nn.Module):
     value_layers: int = 2
     value_hidden: int = 0
     activation: str = "tanh"
+    weight_init: str = "orthogonal"
 
     def setup(self):
         value_hidden = self.value_hidden or self.hidden
-        self.torso = Torso(self.hidden, self.activation)
+        self.torso = Torso(self.hidden, self.activation, self.weight_init)
         if not self.share_first_layer:
-            self.value_torso = Torso(value_hidden, self.activation)
+            self.value_torso = Torso(value_hidden, self.activation, self.weight_init)
         state_dependent = self.policy == "tanh_gaussian"
         policy_out = self.action_dim * (2 if state_dependent else 1)
-        self.policy_head = Head(self.hidden, policy_out, 0.01, self.policy_layers - 1, self.activation)
-        self.value_head = Head(value_hidden, 1, 1.0, self.value_layers - 1, self.activation)
+        init = self.weight_init
+        self.policy_head = Head(self.hidden, policy_out, 0.01, self.policy_layers - 1, self.activation, init)
+        self.value_head = Head(value_hidden, 1, 1.0, self.value_layers - 1, self.activation, init)
         if not state_dependent:
             self.log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,))
 

@@ -118,6 +118,7 @@ def make_agent(config: Config, obs_dim: int, action_dim: int) -> Agent:
         value_layers=config.value_layers,
         value_hidden=config.value_hidden_size,
         activation=config.activation,
+        weight_init=config.actor_critic_init,
     )
     return Agent(imputer=make_imputer(config), actor_critic=actor_critic, obs_dim=obs_dim, action_dim=action_dim)
 

@@ -38,6 +38,7 @@ BAD_INPUTS = [
     (["activation=relu"], "activation='relu' is unknown; allowed: tanh, swish"),
     (["kalman_update=qr"], "kalman_update='qr' is unknown; allowed: whitened, joseph, sequential"),
     (["advantage_estimator=vtrace"], "advantage_estimator='vtrace' is unknown; allowed: gae, brax"),
+    (["actor_critic_init=xavier"], "actor_critic_init='xavier' is unknown; allowed: orthogonal, lecun_uniform"),
     (["value_layers=0"], "value_layers=0: must be a positive integer"),
     (["advantage_horizon=-1"], "advantage_horizon=-1: must be an integer >= 0"),
     (["advantage_horizon=5"], "advantage_horizon=5 does not divide unroll_length=64"),

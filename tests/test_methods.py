@@ -154,6 +154,32 @@ def test_actor_critic_depth_width_and_activation_follow_the_config():
     np.testing.assert_allclose(paper.apply({"params": p}, s, extra)[2], want, rtol=1e-5)
 
 
+def test_actor_critic_init_orthogonal_gains_or_lecun_uniform_bounds():
+    """``orthogonal``: hidden kernels with orthogonal columns of norm √2, the policy's output
+    at 0.01; ``lecun_uniform``: every kernel inside ±√(3 / fan_in), the output too."""
+    extra = jnp.zeros(0)
+    kernels = {}
+    for init in ("orthogonal", "lecun_uniform"):
+        net = ActorCritic(action_dim=A, hidden=64, share_first_layer=False, weight_init=init)
+        kernels[init] = net.init(jax.random.PRNGKey(0), jnp.zeros(D), extra)["params"]
+    ortho = kernels["orthogonal"]
+    hidden = np.asarray(ortho["policy_head"]["Dense_0"]["kernel"])  # [64, 64]
+    np.testing.assert_allclose(hidden.T @ hidden, 2.0 * np.eye(64), atol=1e-4)
+    out = np.asarray(ortho["policy_head"]["Dense_1"]["kernel"])  # [64, A]
+    np.testing.assert_allclose(out.T @ out, 1e-4 * np.eye(A), atol=1e-8)
+    for name, layer in jax.tree_util.tree_flatten_with_path(kernels["lecun_uniform"])[0]:
+        if name[-1].key == "bias":
+            np.testing.assert_array_equal(np.asarray(layer), 0.0)
+        if name[-1].key != "kernel":  # biases, and the gaussian policy's log σ
+            continue
+        fan_in, bound = layer.shape[0], np.sqrt(3.0 / layer.shape[0])
+        assert np.all(np.abs(np.asarray(layer)) <= bound), name
+        # uniform on ±bound: the variance is bound² / 3 = 1 / fan_in (within sampling error)
+        assert abs(float(np.var(np.asarray(layer))) * fan_in - 1.0) < 0.5, name
+    lecun_out = np.asarray(kernels["lecun_uniform"]["policy_head"]["Dense_1"]["kernel"])
+    assert np.abs(lecun_out).max() > 10 * np.abs(out).max()  # no 0.01 gain on the output
+
+
 def test_bi_linearized_predict_carries_the_belief_covariance_through_the_jacobian():
     """predict_covariance=linearized: Σ̃ = J Σ Jᵀ + f^Σ with J = ∂f^μ/∂μ, checked against a
     central finite-difference Jacobian; the paper's ``model`` ignores Σ_{t−1}."""
