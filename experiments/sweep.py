@@ -29,8 +29,11 @@ the latency of their sequential steps, not by the GPU's throughput: the oracle's
 run of 1M Hopper steps took 205 s alone. So by default the programs run concurrently,
 and their steps/s and execution times are those of a shared device; ``--exclusive`` runs
 them one at a time (``--priority``, default ``bi``, first once compiled) for unshared
-timings. If that holds, more seeds in a program should cost little extra wall time
-(not measured yet).
+timings; ``--exclusive-timing`` trains them concurrently (steps/s of a shared device) and
+times each one's execution alone, once no program is training any more. On an H100
+(session 14) a chunk of 27 BI runs took 2.5× the time of one of 3 oracle runs: more runs
+in a program cost little extra wall time. What sharing the GPU between programs costs
+each of them is not measured yet.
 A program's result is written as soon as its grid is done, before its timings.
 
 A grid longer than one device call (10 minutes): ``--state DIR --pause-after S`` saves each
@@ -144,9 +147,13 @@ def run_program(
     turn=contextlib.nullcontext,
     state_dir: str | None = None,
     deadline: float | None = None,
+    timing_turn=None,
+    trained: Callable[[], None] = lambda: None,
 ) -> bool:
     """Trains and evaluates one (task, method) grid, one chunk of ``eval_every`` updates at a
-    time (``experiments.resumable``); ``turn()`` wraps the device work. ``save(result, trace)``
+    time (``experiments.resumable``); ``turn()`` wraps the device work, ``timing_turn()``
+    (default ``turn``) the execution-time measurement, and ``trained()`` is called once the
+    training has finished or paused. ``save(result, trace)``
     is called as soon as the grid is done (the result without timings), then again with the
     execution time and the BI episode trace, so a time limit that cuts the second phase keeps
     the first. With ``state_dir`` the grid's state is saved after every chunk and resumed
@@ -175,6 +182,7 @@ def run_program(
         turn=turn,
         log=lambda message: print(f"[{name}] {message}", flush=True),
     )
+    trained()
     if outcome.result is None:
         return False
     result, compile_s, run_s = outcome.result, outcome.compile_s, outcome.run_s
@@ -224,7 +232,14 @@ def run_program(
     setting = jax.tree.map(lambda x: jnp.asarray(x[shown]), result.state.setting)
     key = jax.random.PRNGKey(config.seed)
     timing = time_execution(
-        protocol.env, protocol.agent, best.params, best.norm, setting, key, config.episode_length, turn=turn
+        protocol.env,
+        protocol.agent,
+        best.params,
+        best.norm,
+        setting,
+        key,
+        config.episode_length,
+        turn=timing_turn or turn,
     )
     out["execution"].update(timing)
     trace = record_episode(  # the episode time_execution ran: its program is compiled already
@@ -267,23 +282,32 @@ def worker(args: argparse.Namespace) -> None:
             json.dump(result, f, indent=2)
         os.replace(path + ".tmp", path)
 
+    timing_turn, trained = None, lambda: None
     if args.exclusive:
         priority = [p for p in args.priority.split(",") if p]
         turn = lambda: workers.device_turn(name, priority, args.scratch)  # noqa: E731
     else:
         turn = contextlib.nullcontext
+        if args.exclusive_timing:
+            timing_turn = lambda: workers.quiet_device(args.scratch)  # noqa: E731
+            trained = lambda: workers.done_training(name, args.scratch)  # noqa: E731
     state_dir = os.path.join(args.state, name) if args.state else None
-    finished = run_program(
-        name,
-        spec["overrides"],
-        [tuple(s) for s in spec["settings"]],
-        spec["num_seeds"],
-        spec["num_episodes"],
-        save,
-        turn=turn,
-        state_dir=state_dir,
-        deadline=args.deadline,
-    )
+    try:
+        finished = run_program(
+            name,
+            spec["overrides"],
+            [tuple(s) for s in spec["settings"]],
+            spec["num_seeds"],
+            spec["num_episodes"],
+            save,
+            turn=turn,
+            state_dir=state_dir,
+            deadline=args.deadline,
+            timing_turn=timing_turn,
+            trained=trained,
+        )
+    finally:  # a worker that failed must not keep the others' timings waiting
+        trained()
     if not finished:
         sys.exit(PAUSED)
     if state_dir:  # a later call of the same sweep takes these instead of running the program again
@@ -339,6 +363,11 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="run the programs on the device one at a time (unshared timings; default: concurrently)",
     )
+    parser.add_argument(
+        "--exclusive-timing",
+        action="store_true",
+        help="train concurrently, but time each program's execution alone, once no program is training",
+    )
     parser.add_argument("--priority", default="bi", help="with --exclusive: methods that go first once compiled")
     parser.add_argument("--timeout", type=float, default=3600.0, help="seconds before unfinished workers are killed")
     parser.add_argument(
@@ -369,6 +398,8 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.tiny:
         args.layout, args.tasks, args.seeds = "tiny", "inverted_pendulum", 1
+    if args.exclusive and args.exclusive_timing:
+        parser.error("--exclusive already times every program alone: drop --exclusive-timing")
     if args.pause_after is not None and (not args.state or args.pause_after <= 0):
         parser.error("--pause-after needs --state (where the paused programs' state goes) and a positive value")
     specs = plan(parser, args)
@@ -386,12 +417,15 @@ def main(argv: list[str] | None = None) -> None:
     # Workers share the GPU: none may take most of its memory up front.
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     scratch = tempfile.mkdtemp(prefix="sweep-")
+    if args.exclusive_timing:
+        workers.mark_training([s["name"] for s in pending], scratch)
     started = time.perf_counter()
     commands = {
         s["name"]: ["experiments.sweep", "--out", args.out, "--worker", s["name"], "--spec", json.dumps(s)]
         + ["--priority", ",".join(f"{t}_{m}" for t in parse_list(args.tasks, str) for m in args.priority.split(","))]
         + ["--scratch", scratch]
         + (["--exclusive"] if args.exclusive else [])
+        + (["--exclusive-timing"] if args.exclusive_timing else [])
         + (["--state", args.state] if args.state else [])
         + (["--deadline", repr(deadline)] if deadline is not None else [])
         for s in pending

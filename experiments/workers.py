@@ -5,6 +5,12 @@ program on a fresh GPU machine), so an experiment starts one worker process per 
 and lets them compile concurrently; each then holds an exclusive file lock
 (``device_turn``) for its compiled call, so the GPU runs one program at a time and every
 timing is that of an unshared device. Wall time ≈ the slowest compile + the sum of runs.
+
+Programs bound by the latency of their sequential steps gain from sharing the GPU while
+they train; only their timings need it alone. ``training`` marks a worker as training
+(a file in the scratch folder, made by the launcher before any worker starts), and
+``quiet_device`` holds the device lock once no worker is marked: wall time ≈ the slowest
+compile + the longest shared training + the sum of the timings.
 """
 
 from __future__ import annotations
@@ -50,6 +56,36 @@ def device_turn(name: str, priority: list[str], scratch: str):
                 fcntl.flock(lock, fcntl.LOCK_UN)
     finally:
         open(f"{scratch}/{name}.done", "w").close()
+
+
+def training_marker(name: str, scratch: str) -> str:
+    return os.path.join(scratch, f"{name}.training")
+
+
+def mark_training(names: list[str], scratch: str) -> None:
+    """Marks every worker as training before any starts, so none can time too early."""
+    for name in names:
+        open(training_marker(name, scratch), "w").close()
+
+
+def done_training(name: str, scratch: str) -> None:
+    """This worker no longer uses the device for training (finished, paused or failed)."""
+    with contextlib.suppress(FileNotFoundError):
+        os.remove(training_marker(name, scratch))
+
+
+@contextlib.contextmanager
+def quiet_device(scratch: str, poll_s: float = 0.5):
+    """Holds the device lock for the body once no worker is marked as training: for a
+    timing that must not share the GPU with training programs, one timing at a time."""
+    with open(f"{scratch}/device.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            while any(f.endswith(".training") for f in os.listdir(scratch)):
+                time.sleep(poll_s)
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def run_workers(commands: dict[str, list[str]], log_dir: str, timeout: float) -> dict[str, int | None]:

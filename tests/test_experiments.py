@@ -61,6 +61,47 @@ def _row(task, method, eta, sigma, seed, reward, std=0.0, mse=0.1):
     )
 
 
+def test_timings_wait_until_no_program_trains_and_go_one_at_a_time(tmp_path):
+    """--exclusive-timing: quiet_device lets a timing start only once every worker marked
+    as training is done (finished, paused or failed), and only one timing at a time."""
+    import threading
+    import time
+
+    scratch = str(tmp_path)
+    workers.mark_training(["hopper_bi", "hopper_ei"], scratch)
+    entered, leave = threading.Event(), threading.Event()
+
+    def timing():
+        with workers.quiet_device(scratch, poll_s=0.01):
+            entered.set()
+            leave.wait(5.0)
+
+    first = threading.Thread(target=timing)
+    first.start()
+    time.sleep(0.2)
+    assert not entered.is_set()  # both still train
+    workers.done_training("hopper_bi", scratch)
+    time.sleep(0.2)
+    assert not entered.is_set()  # hopper_ei still trains
+    workers.done_training("hopper_ei", scratch)
+    assert entered.wait(2.0)
+    workers.done_training("hopper_ei", scratch)  # again (the worker's finally): no error
+    second_entered = threading.Event()
+
+    def second_timing():
+        with workers.quiet_device(scratch, poll_s=0.01):
+            second_entered.set()
+
+    second = threading.Thread(target=second_timing)
+    second.start()
+    time.sleep(0.2)
+    assert not second_entered.is_set()  # the first timing holds the device
+    leave.set()
+    first.join(2.0)
+    assert second_entered.wait(2.0)
+    second.join(2.0)
+
+
 def test_sweep_settings_and_plan_validate_before_compiling():
     from experiments import sweep
 
@@ -71,6 +112,8 @@ def test_sweep_settings_and_plan_validate_before_compiling():
         sweep.main(["--tasks", "ant", "--set", "hidden_size=-1", "--out", "/nonexistent/never-created"])
     with pytest.raises(SystemExit):
         sweep.main(["--tasks", "humanoid", "--out", "/nonexistent/never-created"])
+    with pytest.raises(SystemExit):
+        sweep.main(["--exclusive", "--exclusive-timing", "--out", "/nonexistent/never-created"])
     for layout in sweep.LAYOUTS:
         for method in ("bi", "dr", "ppo"):
             make_config(sweep.program_overrides(layout, "hopper", method, None, {}))
