@@ -178,6 +178,9 @@ def test_actor_critic_init_orthogonal_gains_or_lecun_uniform_bounds():
         assert abs(float(np.var(np.asarray(layer))) * fan_in - 1.0) < 0.5, name
     lecun_out = np.asarray(kernels["lecun_uniform"]["policy_head"]["Dense_1"]["kernel"])
     assert np.abs(lecun_out).max() > 10 * np.abs(out).max()  # no 0.01 gain on the output
+    from bippo_jax import config, networks
+
+    assert config.ACTOR_CRITIC_INITS == networks.INITS  # the config's names are the network's
 
 
 def test_bi_linearized_predict_carries_the_belief_covariance_through_the_jacobian():
