@@ -270,13 +270,15 @@ def run_episodes(
     episodes that happen to finish within an update. ``deterministic`` acts with the policy
     mean. ``belief_stats`` (static) also scores the agent's belief against s_t, when its
     state is a ``Belief``; it costs a Cholesky factorization per step and env, and keeps
-    every step's NLL ([episode_length, B]) for its median.
+    every step's NLL ([episode_length, B]), from which its mean, median and the share of
+    steps without a density are read.
     """
     k_reset, k_steps = jax.random.split(key)
     carry = reset(env, agent, params, k_reset, num_envs, setting)
     with_beliefs = belief_stats and isinstance(carry.agent_state, Belief)
     zeros = jnp.zeros((num_envs,))
-    # Steps after an env's first episode ended (and those never run) stay NaN: the median skips them.
+    # Steps after an env's first episode ended (those never run too), and steps whose belief
+    # has no density, stay NaN: the NLL's statistics skip them.
     nll_steps = jnp.full((episode_length if with_beliefs else 0, num_envs), jnp.nan)
 
     step_keys = jax.random.split(k_steps, episode_length)
@@ -284,20 +286,11 @@ def run_episodes(
     def step(state):
         t, carry, alive, sums, nll_steps = state
         carry, (transition, _) = env_step(env, agent, params, norm, setting, carry, step_keys[t], deterministic)
-        nll, coverage, invalid = zeros, zeros, zeros
+        coverage = zeros
         if with_beliefs:
             nll, coverage = jax.vmap(belief_calibration)(carry.agent_state, transition.inp.clean_obs)
-            has_density = jnp.isfinite(nll)
-            nll_steps = nll_steps.at[t].set(jnp.where((alive > 0) & has_density, nll, jnp.nan))
-            nll, invalid = jnp.where(has_density, nll, 0.0), (~has_density).astype(zeros.dtype)
-        increments = (
-            transition.env_reward,
-            jnp.ones_like(zeros),
-            transition.imputation_sq_error,
-            nll,
-            coverage,
-            invalid,
-        )
+            nll_steps = nll_steps.at[t].set(jnp.where(alive > 0, nll, jnp.nan))
+        increments = (transition.env_reward, jnp.ones_like(zeros), transition.imputation_sq_error, coverage)
         sums = accumulate_alive(sums, increments, alive)
         alive = alive * (1.0 - (transition.termination + transition.truncation > 0))
         return t + 1, carry, alive, sums, nll_steps
@@ -310,20 +303,30 @@ def run_episodes(
     # sums equal those of all episode_length steps, and failing policies (a hopper falls in
     # tens of steps) are evaluated in tens of steps. Under vmap the loop runs until the
     # last batch member is done.
-    init = (jnp.int32(0), carry, jnp.ones((num_envs,)), (zeros,) * 6, nll_steps)
+    init = (jnp.int32(0), carry, jnp.ones((num_envs,)), (zeros,) * 4, nll_steps)
     _, _, _, sums, nll_steps = jax.lax.while_loop(running, step, init)
-    reward, length, sq_error, nll, coverage, invalid = sums
+    reward, length, sq_error, coverage = sums
     per_step = lambda total: total / jnp.maximum(length, 1.0)  # noqa: E731
-    scored = length - invalid  # the steps whose belief had a density
     missing = jnp.full((num_envs,), jnp.nan)
+    if not with_beliefs:
+        return EpisodeMetrics(
+            reward=reward,
+            length=length,
+            imputation_mse=per_step(sq_error),
+            belief_nll=missing,
+            belief_coverage=missing,
+            belief_nll_median=missing,
+            belief_nll_invalid=missing,
+        )
+    scored = jnp.sum(jnp.isfinite(nll_steps), axis=0)  # the first episode's steps that had a density
     return EpisodeMetrics(
         reward=reward,
         length=length,
         imputation_mse=per_step(sq_error),
-        belief_nll=jnp.where(scored > 0, nll / jnp.maximum(scored, 1.0), jnp.nan) if with_beliefs else missing,
-        belief_coverage=per_step(coverage) if with_beliefs else missing,
-        belief_nll_median=jnp.nanmedian(nll_steps, axis=0) if with_beliefs else missing,
-        belief_nll_invalid=per_step(invalid) if with_beliefs else missing,
+        belief_nll=jnp.nanmean(nll_steps, axis=0),  # NaN where no step had a density
+        belief_coverage=per_step(coverage),
+        belief_nll_median=jnp.nanmedian(nll_steps, axis=0),
+        belief_nll_invalid=per_step(length - scored),
     )
 
 

@@ -7,8 +7,9 @@ and lets them compile concurrently; each then holds an exclusive file lock
 timing is that of an unshared device. Wall time ≈ the slowest compile + the sum of runs.
 
 Programs bound by the latency of their sequential steps gain from sharing the GPU while
-they train; only their timings need it alone. ``training`` marks a worker as training
-(a file in the scratch folder, made by the launcher before any worker starts), and
+they train; only their timings need it alone. ``mark_training`` marks the workers as
+training (a file each in the scratch folder, made by the launcher before any worker
+starts), ``done_training`` unmarks one, and
 ``quiet_device`` holds the device lock once no worker is marked: wall time ≈ the slowest
 compile + the longest shared training + the sum of the timings.
 """
@@ -58,8 +59,11 @@ def device_turn(name: str, priority: list[str], scratch: str):
         open(f"{scratch}/{name}.done", "w").close()
 
 
+TRAINING = ".training"  # a worker's marker file in the scratch folder: <name>.training
+
+
 def training_marker(name: str, scratch: str) -> str:
-    return os.path.join(scratch, f"{name}.training")
+    return os.path.join(scratch, name + TRAINING)
 
 
 def mark_training(names: list[str], scratch: str) -> None:
@@ -81,7 +85,7 @@ def quiet_device(scratch: str, poll_s: float = 0.5):
     with open(f"{scratch}/device.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
-            while any(f.endswith(".training") for f in os.listdir(scratch)):
+            while any(f.endswith(TRAINING) for f in os.listdir(scratch)):
                 time.sleep(poll_s)
             yield
         finally:
