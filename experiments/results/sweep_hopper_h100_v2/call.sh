@@ -7,10 +7,12 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export GIT_COMMIT=${GIT_COMMIT:-unknown} XLA_FLAGS=--xla_gpu_autotune_level=0
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 PAUSE=${PAUSE:-500}
+# Session 17 ran the last two with METHODS=bmi,adr.
+METHODS=${METHODS:-bi,fa,bmi,dr,adr}
 T0=$(date +%s)
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/card.txt"
-timeout $(( PAUSE + 60 )) python3 -u -m experiments.sweep --tasks hopper --methods bi,fa,bmi,dr,adr --seeds 3 \
-  --exclusive --priority bi,fa,bmi,dr,adr --state /tmp/sweep_state --pause-after "$PAUSE" --timeout $(( PAUSE + 50 )) \
+timeout $(( PAUSE + 60 )) python3 -u -m experiments.sweep --tasks hopper --methods "$METHODS" --seeds 3 \
+  --exclusive --priority "$METHODS" --state /tmp/sweep_state --pause-after "$PAUSE" --timeout $(( PAUSE + 50 )) \
   --out /tmp/sweep_hopper --archive "$OUT/sweep_hopper.tar.gz" > "$OUT/sweep.log" 2>&1
 echo "sweep rc $? at $(( $(date +%s) - T0 )) s" | tee -a "$OUT/timeline.txt"
 # A grid still paused at the session's last call can resume in a later session from this.
