@@ -36,6 +36,7 @@ ACTIVATIONS = ("tanh", "swish")  # bippo_jax.networks.ACTIVATIONS
 REFILTER = ("minibatch", "epoch")
 ACTOR_CRITIC_INITS = ("orthogonal", "lecun_uniform")  # bippo_jax.networks.INITS
 ADVANTAGE_ESTIMATORS = ("gae", "brax")  # bippo_jax.losses.gae's estimator=
+ADVANTAGE_RECOMPUTE = ("never", "epoch", "minibatch")
 PREDICT_COVARIANCE = ("model", "linearized")
 KALMAN_UPDATE = ("whitened", "joseph", "sequential")  # bippo_jax.belief.KALMAN_FORMS (config imports no JAX)
 
@@ -103,10 +104,20 @@ class Config:
       normalize_rewards: divide rewards by the running std of the discounted return
         (OpenAI Baselines' VecNormalize, which the paper's PPO used).
       normalize_observations: running mean/std over *observed* entries only.
-      recompute_advantages: before every epoch, recompute V over the whole batch (and the
-        bootstrap) with the current parameters and redo GAE, as Brax's PPO does (inside
-        each minibatch) and Andrychowicz et al. 2021 recommend; else GAE once per update
-        on the rollout's values (Baselines, the paper). Costs one forward pass per epoch.
+      recompute_advantages: when V is recomputed with the current parameters and GAE
+        redone. ``never``: GAE once per update on the rollout's values (Baselines, the
+        paper). ``epoch``: before every epoch, over the whole batch and its bootstrap (one
+        forward pass per epoch; Andrychowicz et al. 2021 recommend it). ``minibatch``:
+        inside every minibatch's loss, from the V its own forward pass computes, each
+        sequence bootstrapped from V of the step after it (its one extra step), as Brax's
+        PPO does: GAE must then fit in a sequence, so the GAE window (advantage_horizon,
+        or unroll_length when 0) must divide seq_len (Brax's Ant: seq_len = horizon = 5).
+        ``true``/``false`` are read as ``epoch``/``never`` (the option was a switch).
+      normalize_before_update: the observation normalizer absorbs the rollout's observed
+        entries *before* the update, and the update re-runs the batch (and maps its stored
+        start states) in the new statistics' units, as Brax's PPO does; else after it, the
+        update seeing the batch as the rollout did (Baselines). The rollout's log π_old and
+        V_old stay as acted, under the old statistics, in both.
       advantage_horizon: GAE restarts every this many rollout steps, each window
         bootstrapped from V of the step after it, as Brax's PPO computes GAE within each
         unroll (5 steps on Ant); 0 = one segment over the whole rollout (Baselines, the
@@ -191,7 +202,8 @@ class Config:
     reward_scaling: float = 1.0
     normalize_rewards: bool = True
     normalize_observations: bool = True
-    recompute_advantages: bool = False
+    recompute_advantages: str = "never"
+    normalize_before_update: bool = False
     advantage_horizon: int = 0
     advantage_estimator: str = "gae"
     refilter: str = "minibatch"
@@ -357,6 +369,18 @@ def _parse_value(key: str, text: str, kind: str) -> Any:
     return text
 
 
+# Values an option took before it grew more choices, as saved configs and old commands
+# spell them: recompute_advantages was a switch (true = once per epoch).
+_LEGACY_VALUES: dict[str, dict[Any, Any]] = {
+    "recompute_advantages": {True: "epoch", False: "never", "true": "epoch", "false": "never"},
+}
+
+
+def _legacy_key(value: Any) -> Any:
+    """A lookup key for ``_LEGACY_VALUES``: bools as themselves (1 == True must not match), text lowered."""
+    return value.lower() if isinstance(value, str) else value if isinstance(value, bool) else None
+
+
 def _resolve_preset(name: str) -> str:
     if name != "auto":
         return name
@@ -380,6 +404,7 @@ def make_config(overrides: dict[str, Any] | None = None) -> Config:
     for key, value in overrides.items():
         kind = types[key] if isinstance(types[key], str) else types[key].__name__
         typed[key] = _parse_value(key, value, kind) if isinstance(value, str) else value
+        typed[key] = _LEGACY_VALUES.get(key, {}).get(_legacy_key(typed[key]), typed[key])
     preset = typed.pop("preset", "cpu")
     if preset not in PRESETS:
         raise ConfigError(f"preset={preset!r} is unknown; allowed: {', '.join(PRESETS)}")
@@ -455,6 +480,7 @@ def validate(config: Config) -> None:
     _choice("actor_critic_init", c.actor_critic_init, ACTOR_CRITIC_INITS)
     _choice("refilter", c.refilter, REFILTER)
     _choice("advantage_estimator", c.advantage_estimator, ADVANTAGE_ESTIMATORS)
+    _choice("recompute_advantages", c.recompute_advantages, ADVANTAGE_RECOMPUTE)
     _choice("predict_covariance", c.predict_covariance, PREDICT_COVARIANCE)
     _choice("kalman_update", c.kalman_update, KALMAN_UPDATE)
     _choice("backend", c.backend, BACKENDS)
@@ -523,6 +549,14 @@ def validate(config: Config) -> None:
         raise ConfigError(
             f"advantage_horizon={c.advantage_horizon} does not divide unroll_length={c.unroll_length}; "
             "choose one that divides it, or 0 for the whole rollout"
+        )
+    gae_window = c.advantage_horizon or c.unroll_length
+    if c.recompute_advantages == "minibatch" and c.seq_len % gae_window:
+        raise ConfigError(
+            f"recompute_advantages='minibatch' computes GAE inside each sequence, but its window "
+            f"(advantage_horizon={c.advantage_horizon}, i.e. {gae_window} steps) does not divide "
+            f"seq_len={c.seq_len}; choose a seq_len that is a multiple of the window (Brax's Ant: "
+            "seq_len=advantage_horizon=5), or recompute_advantages=epoch"
         )
     if c.num_sequences % c.num_minibatches:
         raise ConfigError(

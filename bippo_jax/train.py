@@ -5,13 +5,15 @@ One call of ``train_fn(key, eta, sigma)`` is the whole run: ``lax.scan`` over up
   1. rollout: num_envs environments × unroll_length steps (``rollout.rollout``), storing
      the agent state at every seq_len-step sequence start;
   2. GAE on the stored values (``losses.gae``: over the whole rollout, or restarted
-     every ``advantage_horizon`` steps as Brax's PPO does);
+     every ``advantage_horizon`` steps as Brax's PPO does; ``recompute_advantages`` redoes
+     it with the current V before every epoch or inside every minibatch);
   3. update_epochs passes of num_minibatches minibatches of whole sequences: the agent
      re-runs every sequence from its stored start with the *current* parameters (BI-PPO
      re-filters its beliefs: Algorithm 1, line 14) and J = −L^policy + λv L^value −
      λp L̂^model − c_H H is minimized with Adam;
   4. the observation normalizer absorbs the rollout's observed entries, and carried
-     agent states are mapped to the new coordinates.
+     agent states are mapped to the new coordinates (``normalize_before_update``: before
+     step 3, which then re-runs the batch in the new coordinates, as Brax's PPO does).
 
 ``jax.vmap(train_fn)(keys)`` trains several seeds at once; η and σ are array arguments,
 so ``jax.vmap(train_fn, in_axes=(None, 0))(key, etas)`` trains a robustness curve.
@@ -45,6 +47,7 @@ from bippo_jax.rollout import (
     Corruption,
     EnvCarry,
     Transition,
+    agent_input,
     bootstrap_value,
     evaluate,
     noise_variance,
@@ -76,7 +79,13 @@ class Batch(NamedTuple):
     targets: jax.Array
     # [N, L, ...] the imputer state entering every step, when the epoch re-filtered the
     # whole batch at its start (``refilter=epoch``); None: each minibatch replays its own.
+    # With ``recompute_advantages=minibatch`` it has one more step (see next_inp).
     step_states: Any = None
+    # ``recompute_advantages=minibatch`` only: the rewards the update learns from [N, L]
+    # (scaled, maybe normalized) and the input of the step after each sequence [N, ...],
+    # which the minibatch's forward pass runs one step further for its bootstrap V.
+    rewards: jax.Array | None = None
+    next_inp: Any = None
 
 
 LOSS_METRICS = ("policy_objective", "value_loss", "model_nll", "entropy", "approx_kl", "clip_fraction")
@@ -140,17 +149,22 @@ def minibatch_loss(agent: Agent, config: Config, params, batch: Batch, noise_var
     (−L^policy + λv L^value − c_H H, −λp L̂^model), J = their sum. ``key`` draws the
     entropy estimate."""
     t = batch.transitions
+    inputs = update_inputs(batch)
     if batch.step_states is None:
-        _, out = jax.vmap(agent.replay, in_axes=(None, 0, 0, None))(params, batch.start_state, t.inp, noise_var)
+        _, out = jax.vmap(agent.replay, in_axes=(None, 0, 0, None))(params, batch.start_state, inputs, noise_var)
     else:
-        out = jax.vmap(agent.parallel_steps, in_axes=(None, 0, 0, None))(params, batch.step_states, t.inp, noise_var)
+        out = jax.vmap(agent.parallel_steps, in_axes=(None, 0, 0, None))(params, batch.step_states, inputs, noise_var)
+    advantages, targets = batch.advantages, batch.targets
+    if batch.next_inp is not None:  # recompute_advantages=minibatch: GAE from this pass's own V
+        advantages, targets = sequence_advantages(config, batch, jax.lax.stop_gradient(out.value))
+        out = jax.tree.map(lambda x: x[:, :-1], out)  # the bootstrap step has no loss
     log_prob = policy.distribution(out.loc, out.log_std).log_prob(t.action)
     entropy = policy.entropy(config.policy, out.loc, out.log_std, key).mean()
-    advantages = losses.normalize_advantages(batch.advantages)
+    advantages = losses.normalize_advantages(advantages)
     policy_objective, approx_kl, clip_fraction = losses.clipped_surrogate(
         log_prob, t.log_prob, advantages, config.clip_eps
     )
-    value_term = losses.value_loss(out.value, batch.targets)
+    value_term = losses.value_loss(out.value, targets)
     model_log_lik = -jnp.mean(out.imputation.loss)
     actor_critic = losses.actor_critic_objective(
         policy_objective, value_term, entropy, config.value_coef, config.entropy_coef
@@ -165,6 +179,39 @@ def minibatch_loss(agent: Agent, config: Config, params, batch: Batch, noise_var
         clip_fraction=clip_fraction,
     )
     return terms, metrics
+
+
+def update_inputs(batch: Batch):
+    """The inputs the update re-runs each sequence over [N, L(+1), ...]: the stored steps,
+    and with ``recompute_advantages=minibatch`` the step after the sequence as well."""
+    if batch.next_inp is None:
+        return batch.transitions.inp
+    extend = lambda x, nxt: jnp.concatenate([x, nxt[:, None]], axis=1)  # noqa: E731
+    return jax.tree.map(extend, batch.transitions.inp, batch.next_inp)
+
+
+def sequence_advantages(config: Config, batch: Batch, values: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(Â, V targets) [N, L] by GAE inside each sequence, from ``values`` [N, L + 1]: V at its
+    L steps and at the step after it, the bootstrap (``recompute_advantages=minibatch``).
+
+    The sequence starts at a multiple of the GAE window (validate: the window divides
+    seq_len), so its windows are the rollout's and the result equals ``losses.gae`` over the
+    whole rollout with the same V (tested); only V comes from the current parameters.
+    """
+    t = batch.transitions
+    time_major = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [N, L] <-> [L, N]
+    advantages, targets = losses.gae(
+        time_major(batch.rewards),
+        time_major(values[:, :-1]),
+        values[:, -1],
+        time_major(t.termination),
+        time_major(t.truncation),
+        config.gamma,
+        config.gae_lambda,
+        window=config.advantage_horizon or None,
+        estimator=config.advantage_estimator,
+    )
+    return time_major(advantages), time_major(targets)
 
 
 def gradients(loss_fn: Callable[..., Any], max_grad_norm: float, params, *args):
@@ -259,6 +306,24 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             return normalization.update_stats(norm, transitions.raw_clean, jnp.ones_like(transitions.inp.mask))
         return normalization.update_stats(norm, transitions.raw_obs, transitions.inp.mask)
 
+    def renormalize_states(states, old, new):  # [B, ...] carried imputer states into new units
+        if not jax.tree.leaves(states):  # stateless methods carry ()
+            return states
+        return jax.vmap(agent.imputer.renormalize, in_axes=(0, None, None))(states, old, new)
+
+    def in_new_units(transitions: Transition, start_states, env_carry: EnvCarry, old, new):
+        """``normalize_before_update``: the rollout's inputs normalized with the ``new``
+        statistics instead of ``old`` (missing slots stay 0), and the stored sequence starts
+        [C, B, ...] and the states carried out of the rollout [B, ...] mapped into its units."""
+        inp = transitions.inp._replace(
+            obs=normalization.normalize(new, transitions.raw_obs, transitions.inp.mask),
+            clean_obs=normalization.normalize(new, transitions.raw_clean),
+        )
+        if jax.tree.leaves(start_states):
+            start_states = jax.vmap(renormalize_states, in_axes=(0, None, None))(start_states, old, new)
+        env_carry = env_carry._replace(agent_state=renormalize_states(env_carry.agent_state, old, new))
+        return transitions._replace(inp=inp), start_states, env_carry
+
     def sgd_step(carry, inputs):
         minibatch, key = inputs
         params, opt_state, noise_var = carry
@@ -348,6 +413,15 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
 
         advantages, targets = advantages_and_targets(flat_time(transitions.value), bootstrap)
 
+        # The statistics the update sees: the rollout's, or (normalize_before_update, as Brax)
+        # the ones that include it, with the batch and every carried state in their units.
+        update_norm = state.norm
+        if config.normalize_before_update:
+            update_norm = update_normalizer(state.norm, transitions)
+            transitions, start_states, env_carry = in_new_units(
+                transitions, start_states, env_carry, state.norm, update_norm
+            )
+
         def chunked(x):  # [T, B] -> [C, L, B]
             return x.reshape((num_chunks, config.seq_len) + x.shape[1:])
 
@@ -364,7 +438,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             _, out = jax.vmap(agent.replay, in_axes=(None, 0, 0, None))(
                 params, batch.start_state, batch.transitions.inp, noise_var
             )
-            fresh_bootstrap = bootstrap_value(agent, params, state.norm, state.setting, env_carry, k_bootstrap)
+            fresh_bootstrap = bootstrap_value(agent, params, update_norm, state.setting, env_carry, k_bootstrap)
             values = jax.lax.stop_gradient(from_sequences(out.value))
             adv, tgt = advantages_and_targets(values, jax.lax.stop_gradient(fresh_bootstrap))
             return batch._replace(advantages=_to_sequences(chunked(adv)), targets=_to_sequences(chunked(tgt)))
@@ -375,20 +449,30 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             advantages=_to_sequences(chunked(advantages)),
             targets=_to_sequences(chunked(targets)),
         )
+        if config.recompute_advantages == "minibatch":
+            # The input after each sequence: the next sequence's first, or after the last
+            # chunk the pending observation (the same input bootstrap_value acts on).
+            pending = agent_input(env_carry, update_norm, k_bootstrap)
+            following = jax.tree.map(
+                lambda x, p: jnp.concatenate([x[1:, 0], p[None]]).reshape((num_sequences,) + p.shape[1:]),
+                transitions.inp,
+                pending,
+            )
+            batch = batch._replace(rewards=_to_sequences(chunked(rewards)), next_inp=following)
         assert batch.advantages.shape == (num_sequences, config.seq_len), batch.advantages.shape
-        noise_var = noise_variance(state.norm, state.setting.sigma)
+        noise_var = noise_variance(update_norm, state.setting.sigma)
 
         def refiltered(params, batch: Batch, noise_var) -> Batch:
             """The state entering every step, from each sequence's stored start, under the
             epoch's starting parameters (forward only): ``refilter=epoch``."""
             _, states = jax.vmap(agent.states_before, in_axes=(None, 0, 0, None))(
-                jax.lax.stop_gradient(params), batch.start_state, batch.transitions.inp, noise_var
+                jax.lax.stop_gradient(params), batch.start_state, update_inputs(batch), noise_var
             )
             return batch._replace(step_states=states)
 
         def run_epoch(carry, key):  # carry = (params, opt_state, noise_var)
             epoch_batch = batch
-            if config.recompute_advantages:
+            if config.recompute_advantages == "epoch":
                 epoch_batch = with_fresh_advantages(carry[0], epoch_batch, noise_var)
             if refilter_per_epoch:
                 epoch_batch = refiltered(carry[0], epoch_batch, noise_var)
@@ -400,10 +484,10 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             jax.random.split(k_epochs, config.update_epochs),
         )
 
-        norm = update_normalizer(state.norm, transitions)
-        if jax.tree.leaves(env_carry.agent_state):  # stateless methods carry ()
-            renormalize = jax.vmap(agent.imputer.renormalize, in_axes=(0, None, None))
-            env_carry = env_carry._replace(agent_state=renormalize(env_carry.agent_state, state.norm, norm))
+        norm = update_norm
+        if not config.normalize_before_update:
+            norm = update_normalizer(state.norm, transitions)
+            env_carry = env_carry._replace(agent_state=renormalize_states(env_carry.agent_state, state.norm, norm))
 
         update = state.update + 1
         schedule = update if scheduled_update is None else scheduled_update  # the same number, maybe unbatched

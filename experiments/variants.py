@@ -50,7 +50,7 @@ SUITES: dict[str, dict[str, dict]] = {
             "ppo_gae_whole_rollout": dict(advantage_horizon=0),  # the gpu preset before 2026-12-15
             "ppo_entropy001": dict(entropy_coef=0.01),  # the gpu preset before 2026-12-14
             "ppo_tanh": dict(policy="tanh_gaussian"),
-            "ppo_recompute": dict(recompute_advantages=True),
+            "ppo_recompute": dict(recompute_advantages="epoch"),
             "ppo_paper_networks": dict(PAPER_NETWORKS),  # the gpu preset before 2026-12-15
         }.items()
     },

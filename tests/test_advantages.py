@@ -11,6 +11,9 @@ identically (this checks that the batch-wide re-filtering starts every sequence 
 stored belief and lines each step up with its own inputs after the shuffle); with several
 minibatches the later ones see beliefs from earlier parameters, so the runs must differ, a
 little.
+
+``recompute_advantages=minibatch`` (GAE inside every minibatch, as Brax's PPO) and
+``normalize_before_update`` (Brax's order of normalizer and update) are checked further down.
 """
 
 from __future__ import annotations
@@ -66,7 +69,7 @@ def assert_same_training(run_a, run_b):
 @pytest.mark.parametrize("epochs", [1, 2])
 def test_recomputed_advantages(epochs):
     base_state, base = run(update_epochs=epochs)
-    state, fresh = run(update_epochs=epochs, recompute_advantages=True)
+    state, fresh = run(update_epochs=epochs, recompute_advantages="epoch")
     if epochs == 1:
         assert_same_training((state, fresh), (base_state, base))
     else:
@@ -91,3 +94,87 @@ def test_refilter_per_epoch(minibatches):
 def test_refilter_rejects_unknown_values():
     with pytest.raises(ConfigError, match="refilter='update' is unknown; allowed: minibatch, epoch"):
         make_config({"refilter": "update"})
+
+
+# ---- recompute_advantages=minibatch: GAE inside each minibatch, as Brax's PPO ----------
+
+
+def test_sequence_advantages_equal_gae_over_the_rollout():
+    """Per-sequence GAE, each sequence bootstrapped from V of the step after it, is the
+    rollout's windowed GAE when the window divides the sequence (both estimators)."""
+    from types import SimpleNamespace
+
+    from bippo_jax import losses
+    from bippo_jax.train import sequence_advantages
+
+    rng = np.random.default_rng(0)
+    T, B, L, window = 12, 3, 6, 3
+    rewards, values = rng.normal(size=(T, B)), rng.normal(size=(T, B))
+    bootstrap = rng.normal(size=(B,))
+    terminations = (rng.random((T, B)) < 0.15).astype(np.float32)
+    truncations = ((rng.random((T, B)) < 0.15) & (terminations == 0)).astype(np.float32)
+    assert terminations.any() and truncations.any()
+
+    def to_sequences(x):  # [T, B] -> [T/L · B, L], the trainer's order (chunk-major)
+        return x.reshape(T // L, L, B).transpose(0, 2, 1).reshape(-1, L)
+
+    following = np.concatenate([values[L::L], bootstrap[None]])  # V after each chunk [C, B]
+    values_ext = np.concatenate([to_sequences(values), following.reshape(-1, 1)], axis=1)
+    batch = SimpleNamespace(
+        rewards=to_sequences(rewards),
+        transitions=SimpleNamespace(termination=to_sequences(terminations), truncation=to_sequences(truncations)),
+    )
+    for estimator in ("gae", "brax"):
+        config = make_config(
+            dict(advantage_horizon=window, gamma=0.9, gae_lambda=0.8, advantage_estimator=estimator, unroll_length=12)
+            | dict(seq_len=L, recompute_advantages="minibatch", num_envs=4, num_minibatches=2)
+        )
+        advantages, targets = sequence_advantages(config, batch, values_ext)
+        ref_adv, ref_tgt = losses.gae(
+            rewards, values, bootstrap, terminations, truncations, 0.9, 0.8, window=window, estimator=estimator
+        )
+        np.testing.assert_allclose(advantages, to_sequences(np.asarray(ref_adv)), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(targets, to_sequences(np.asarray(ref_tgt)), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("refilter", ["minibatch", "epoch"])
+def test_advantages_per_minibatch(refilter):
+    """With one gradient step per update the minibatch's V is the rollout's, so recomputing
+    GAE inside it must train exactly as GAE on the rollout: this checks each sequence's
+    bootstrap step (the next sequence's first input, or the pending one after the last
+    chunk), for BI re-filtered one step past the sequence, and that it has no loss."""
+    layout = dict(update_epochs=1, num_minibatches=1, advantage_horizon=4)
+    # the baseline is shared: with one minibatch both refilter modes train alike (above)
+    assert_same_training(run(**layout, refilter=refilter, recompute_advantages="minibatch"), run(**layout))
+
+
+def test_recompute_advantages_values():
+    assert make_config({"recompute_advantages": "true"}).recompute_advantages == "epoch"
+    assert make_config({"recompute_advantages": "False"}).recompute_advantages == "never"
+    assert make_config({"recompute_advantages": True}).recompute_advantages == "epoch"  # saved configs
+    with pytest.raises(ConfigError, match="recompute_advantages='always' is unknown; allowed: never, epoch, minibatch"):
+        make_config({"recompute_advantages": "always"})
+    with pytest.raises(
+        ConfigError, match=r"its window \(advantage_horizon=0, i.e. 64 steps\) does not divide seq_len=32"
+    ):
+        make_config({"recompute_advantages": "minibatch"})
+    with pytest.raises(ConfigError, match="advantage_horizon=16, i.e. 16 steps"):
+        make_config({"recompute_advantages": "minibatch", "advantage_horizon": 16, "seq_len": 8})
+    make_config({"recompute_advantages": "minibatch", "advantage_horizon": 4, "seq_len": 8})
+
+
+# ---- normalize_before_update: Brax's order -------------------------------------------
+
+
+def test_normalize_before_update():
+    """With learning (almost) off, both orders roll out alike: the normalizer absorbs the same
+    batches, and the beliefs carried out of each rollout are mapped into the new units once,
+    before the update or after it. The update itself sees the batch in other units, so
+    its losses differ."""
+    layout = dict(learning_rate=1e-12, update_epochs=1)
+    (before, before_metrics), (after, after_metrics) = run(**layout, normalize_before_update=True), run(**layout)
+    for a, b in ((before.norm, after.norm), (before.env.agent_state, after.env.agent_state)):
+        jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5), a, b)
+    assert not np.allclose(before_metrics["value_loss"], after_metrics["value_loss"], rtol=1e-3)
+    for name in LOSSES:
+        assert np.all(np.isfinite(before_metrics[name])), name
