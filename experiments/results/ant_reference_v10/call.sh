@@ -2,7 +2,7 @@
 # Session 17: our oracle ppo on Ant to 40M with every one of Brax's PPO choices we know of
 # (issue 2): braxrecipe's five (v9) plus Brax's advantage, GAE inside each minibatch, the
 # normalizer updated before the update, and Brax's kernel initializer; two seeds, and one
-# run with our orthogonal init instead. Three runs side by side on one GPU.
+# run with our orthogonal init instead; and BI-PPO with them to 20M. Four runs side by side.
 set -u
 # Installed once per machine: two of these scripts may start side by side.
 if [ ! -f /tmp/site/.installed ]; then
@@ -18,7 +18,7 @@ BRAX="--set policy=tanh_gaussian --set entropy_coef=0.01 --set clip_eps=0.3 --se
   --set advantage_estimator=brax --set recompute_advantages=minibatch --set normalize_before_update=true"
 oracle() {  # oracle NAME ARGS...: our oracle ppo on Ant, 40M steps
   local d=$1; shift; mkdir -p "$OUT/$d"
-  XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-0.25} timeout ${LIMIT:-560} python3 -u -m experiments.brax_reference \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-0.2} timeout ${LIMIT:-560} python3 -u -m experiments.brax_reference \
     --steps 40000000 --eval-every 10 --only ppo --out "$OUT/$d" "$@" > "$OUT/$d/log.txt" 2>&1
   echo "$d rc $? at $(( $(date +%s) - T0 )) s" >> "$OUT/timeline.txt"
 }
@@ -28,8 +28,16 @@ oracle brax_lecun_s0 $BRAX --set actor_critic_init=lecun_uniform &
 oracle brax_lecun_s1 $BRAX --set actor_critic_init=lecun_uniform --set seed=1 &
 # shellcheck disable=SC2086
 oracle brax_orthogonal_s0 $BRAX &
+# BI-PPO under 30% MAR with the same choices, to 20M (its sequences of 20 steps hold whole
+# 5-step GAE windows, as recompute_advantages=minibatch needs).
+mkdir -p "$OUT/bi_brax_lecun_s0"
+# shellcheck disable=SC2086
+XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-0.2} timeout ${LIMIT:-560} python3 -u -m experiments.brax_reference \
+  --steps 20000000 --eval-every 10 --only bi --bi-seq-len 20 --out "$OUT/bi_brax_lecun_s0" \
+  $BRAX --set actor_critic_init=lecun_uniform > "$OUT/bi_brax_lecun_s0/log.txt" 2>&1
+echo "bi_brax_lecun_s0 rc $? at $(( $(date +%s) - T0 )) s" >> "$OUT/timeline.txt"
 wait
-for d in brax_lecun_s0 brax_lecun_s1 brax_orthogonal_s0; do
+for d in brax_lecun_s0 brax_lecun_s1 brax_orthogonal_s0 bi_brax_lecun_s0; do
   echo "== $d"; grep -v -i warn "$OUT/$d/log.txt" | grep -E "eval|ERROR|oracle|Error" | tail -n 4
   python3 -c "import json,sys; r=json.load(open(sys.argv[1]))['runs'][0]; print({k: r.get(k) for k in ('steps_per_s','compile_s','final_reward','best_reward','env_steps','error')})" "$OUT/$d/summary.json"
 done
