@@ -66,10 +66,16 @@ def assert_same_training(run_a, run_b):
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6), state_a.params, state_b.params)
 
 
+# One update's layout whose only gradient step sees the rollout's parameters: shared by
+# the runs that must then train exactly as GAE on the rollout does.
+ONE_STEP = dict(update_epochs=1, num_minibatches=1, advantage_horizon=4)
+
+
 @pytest.mark.parametrize("epochs", [1, 2])
 def test_recomputed_advantages(epochs):
-    base_state, base = run(update_epochs=epochs)
-    state, fresh = run(update_epochs=epochs, recompute_advantages="epoch")
+    layout = ONE_STEP if epochs == 1 else dict(update_epochs=epochs)
+    base_state, base = run(**layout)
+    state, fresh = run(**layout, recompute_advantages="epoch")
     if epochs == 1:
         assert_same_training((state, fresh), (base_state, base))
     else:
@@ -143,9 +149,8 @@ def test_advantages_per_minibatch(refilter):
     GAE inside it must train exactly as GAE on the rollout: this checks each sequence's
     bootstrap step (the next sequence's first input, or the pending one after the last
     chunk), for BI re-filtered one step past the sequence, and that it has no loss."""
-    layout = dict(update_epochs=1, num_minibatches=1, advantage_horizon=4)
     # the baseline is shared: with one minibatch both refilter modes train alike (above)
-    assert_same_training(run(**layout, refilter=refilter, recompute_advantages="minibatch"), run(**layout))
+    assert_same_training(run(**ONE_STEP, refilter=refilter, recompute_advantages="minibatch"), run(**ONE_STEP))
 
 
 def test_recompute_advantages_values():
