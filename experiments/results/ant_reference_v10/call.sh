@@ -26,8 +26,9 @@ oracle() {  # oracle NAME ARGS...: our oracle ppo on Ant, 40M steps
 oracle brax_lecun_s0 $BRAX --set actor_critic_init=lecun_uniform &
 # shellcheck disable=SC2086
 oracle brax_lecun_s1 $BRAX --set actor_critic_init=lecun_uniform --set seed=1 &
+# ORTHOGONAL=0 leaves this run out (session 17 did: too little device time was left).
 # shellcheck disable=SC2086
-oracle brax_orthogonal_s0 $BRAX &
+[ "${ORTHOGONAL:-1}" = 1 ] && oracle brax_orthogonal_s0 $BRAX &
 # BI-PPO under 30% MAR with the same choices, to 20M (its sequences of 20 steps hold whole
 # 5-step GAE windows, as recompute_advantages=minibatch needs).
 mkdir -p "$OUT/bi_brax_lecun_s0"
@@ -39,6 +40,6 @@ echo "bi_brax_lecun_s0 rc $? at $(( $(date +%s) - T0 )) s" >> "$OUT/timeline.txt
 wait
 for d in brax_lecun_s0 brax_lecun_s1 brax_orthogonal_s0 bi_brax_lecun_s0; do
   echo "== $d"; grep -v -i warn "$OUT/$d/log.txt" | grep -E "eval|ERROR|oracle|Error" | tail -n 4
-  python3 -c "import json,sys; r=json.load(open(sys.argv[1]))['runs'][0]; print({k: r.get(k) for k in ('steps_per_s','compile_s','final_reward','best_reward','env_steps','error')})" "$OUT/$d/summary.json"
+  [ -f "$OUT/$d/summary.json" ] && python3 -c "import json,sys; r=json.load(open(sys.argv[1]))['runs'][0]; print({k: r.get(k) for k in ('steps_per_s','compile_s','final_reward','best_reward','env_steps','error')})" "$OUT/$d/summary.json"
 done
 cat "$OUT/timeline.txt"
