@@ -31,12 +31,14 @@ oracle brax_lecun_s1 $BRAX --set actor_critic_init=lecun_uniform --set seed=1 &
 [ "${ORTHOGONAL:-1}" = 1 ] && oracle brax_orthogonal_s0 $BRAX &
 # BI-PPO under 30% MAR with the same choices, to 20M (its sequences of 20 steps hold whole
 # 5-step GAE windows, as recompute_advantages=minibatch needs).
-mkdir -p "$OUT/bi_brax_lecun_s0"
-# shellcheck disable=SC2086
-XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-0.2} timeout ${LIMIT:-560} python3 -u -m experiments.brax_reference \
-  --steps 20000000 --eval-every 10 --only bi --bi-seq-len 20 --out "$OUT/bi_brax_lecun_s0" \
-  $BRAX --set actor_critic_init=lecun_uniform > "$OUT/bi_brax_lecun_s0/log.txt" 2>&1
-echo "bi_brax_lecun_s0 rc $? at $(( $(date +%s) - T0 )) s" >> "$OUT/timeline.txt"
+if [ "${BI:-1}" = 1 ]; then  # BI=0 leaves it out
+  mkdir -p "$OUT/bi_brax_lecun_s0"
+  # shellcheck disable=SC2086
+  XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-0.2} timeout ${LIMIT:-560} python3 -u -m experiments.brax_reference \
+    --steps 20000000 --eval-every 10 --only bi --bi-seq-len 20 --out "$OUT/bi_brax_lecun_s0" \
+    $BRAX --set actor_critic_init=lecun_uniform > "$OUT/bi_brax_lecun_s0/log.txt" 2>&1
+  echo "bi_brax_lecun_s0 rc $? at $(( $(date +%s) - T0 )) s" >> "$OUT/timeline.txt"
+fi
 wait
 for d in brax_lecun_s0 brax_lecun_s1 brax_orthogonal_s0 bi_brax_lecun_s0; do
   echo "== $d"; grep -v -i warn "$OUT/$d/log.txt" | grep -E "eval|ERROR|oracle|Error" | tail -n 4
