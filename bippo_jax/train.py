@@ -200,18 +200,30 @@ def sequence_advantages(config: Config, batch: Batch, values: jax.Array) -> tupl
     """
     t = batch.transitions
     time_major = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [N, L] <-> [L, N]
-    advantages, targets = losses.gae(
+    advantages, targets = config_gae(
+        config,
         time_major(batch.rewards),
         time_major(values[:, :-1]),
         values[:, -1],
         time_major(t.termination),
         time_major(t.truncation),
+    )
+    return time_major(advantages), time_major(targets)
+
+
+def config_gae(config: Config, rewards, values, bootstrap, terminations, truncations):
+    """``losses.gae`` over a time-major segment with the config's γ, λ, window and estimator."""
+    return losses.gae(
+        rewards,
+        values,
+        bootstrap,
+        terminations,
+        truncations,
         config.gamma,
         config.gae_lambda,
         window=config.advantage_horizon or None,
         estimator=config.advantage_estimator,
     )
-    return time_major(advantages), time_major(targets)
 
 
 def gradients(loss_fn: Callable[..., Any], max_grad_norm: float, params, *args):
@@ -399,17 +411,8 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             )
 
         def advantages_and_targets(values, bootstrap):  # values [T, B], bootstrap [B]
-            return losses.gae(
-                rewards,
-                values,
-                bootstrap,
-                flat_time(transitions.termination),
-                flat_time(transitions.truncation),
-                config.gamma,
-                config.gae_lambda,
-                window=config.advantage_horizon or None,
-                estimator=config.advantage_estimator,
-            )
+            terminations, truncations = flat_time(transitions.termination), flat_time(transitions.truncation)
+            return config_gae(config, rewards, values, bootstrap, terminations, truncations)
 
         advantages, targets = advantages_and_targets(flat_time(transitions.value), bootstrap)
 
