@@ -117,7 +117,8 @@ class Config:
         entries *before* the update, and the update re-runs the batch (and maps its stored
         start states) in the new statistics' units, as Brax's PPO does; else after it, the
         update seeing the batch as the rollout did (Baselines). The rollout's log π_old and
-        V_old stay as acted, under the old statistics, in both.
+        V_old stay as acted, under the old statistics, in both. On CPU Hopper it held the
+        oracle at ~200 against ~360 (experiments/results/cpu_hopper_reference/brax_options_s17).
       advantage_horizon: GAE restarts every this many rollout steps, each window
         bootstrapped from V of the step after it, as Brax's PPO computes GAE within each
         unroll (5 steps on Ant); 0 = one segment over the whole rollout (Baselines, the
