@@ -82,11 +82,17 @@ def draw_observation(key, clean_obs, prev_obs, prev_action, setting: Corruption)
     return jax.vmap(one)(keys, clean_obs, prev_obs, prev_action)
 
 
+def normalized_observations(norm: normalization.NormStats, raw_obs, mask, raw_clean) -> tuple[jax.Array, jax.Array]:
+    """(x_t, s_t) in the normalizer's units, as the agent sees them: x_t's missing slots stay 0."""
+    return normalization.normalize(norm, raw_obs, mask), normalization.normalize(norm, raw_clean)
+
+
 def agent_input(carry: EnvCarry, norm: normalization.NormStats, key: jax.Array) -> StepInput:
+    obs, clean_obs = normalized_observations(norm, carry.raw_obs, carry.mask, carry.raw_clean)
     return StepInput(
-        obs=normalization.normalize(norm, carry.raw_obs, carry.mask),
+        obs=obs,
         mask=carry.mask,
-        clean_obs=normalization.normalize(norm, carry.raw_clean),
+        clean_obs=clean_obs,
         prev_action=carry.prev_action,
         is_first=carry.is_first,
         key=jax.random.split(key, carry.mask.shape[0]),

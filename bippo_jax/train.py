@@ -51,6 +51,7 @@ from bippo_jax.rollout import (
     bootstrap_value,
     evaluate,
     noise_variance,
+    normalized_observations,
     reset,
     rollout,
 )
@@ -327,10 +328,8 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         """``normalize_before_update``: the rollout's inputs normalized with the ``new``
         statistics instead of ``old`` (missing slots stay 0), and the stored sequence starts
         [C, B, ...] and the states carried out of the rollout [B, ...] mapped into its units."""
-        inp = transitions.inp._replace(
-            obs=normalization.normalize(new, transitions.raw_obs, transitions.inp.mask),
-            clean_obs=normalization.normalize(new, transitions.raw_clean),
-        )
+        obs, clean_obs = normalized_observations(new, transitions.raw_obs, transitions.inp.mask, transitions.raw_clean)
+        inp = transitions.inp._replace(obs=obs, clean_obs=clean_obs)
         if jax.tree.leaves(start_states):
             start_states = jax.vmap(renormalize_states, in_axes=(0, None, None))(start_states, old, new)
         env_carry = env_carry._replace(agent_state=renormalize_states(env_carry.agent_state, old, new))
