@@ -77,6 +77,13 @@ class Agent:
             loc, log_std, value = locs.mean(0), log_stds.mean(0), values.mean(0)
         return AgentOutput(loc, log_std, value, imputation)
 
+    def act_on(self, params, policy_input: tuple[jax.Array, jax.Array]) -> AgentOutput:
+        """π and V on a stored actor-critic input (state, extra), the imputer not run: the
+        update's actor-critic phase with ``model_epochs`` > 0. Its imputation carries that
+        input and no loss."""
+        state, extra = policy_input
+        return self._heads(params, Imputation(state=state, extra=extra, imputed=state, loss=jnp.zeros(())))
+
     def unroll(self, params, state, inputs: StepInput, noise_var: jax.Array) -> tuple[Any, AgentOutput]:
         """``step`` over a time-major sequence (inputs [T, ...]) with ``lax.scan``."""
 

@@ -137,6 +137,18 @@ class Config:
         current parameters; ``epoch`` does the same filtering work in one batched pass
         instead of num_minibatches sequential ones. ``dr``/``adr`` train through their
         state and always unroll each minibatch's sequences.
+      model_epochs: 0 (the paper's Algorithm 1): every gradient step minimizes the whole J,
+        re-filtering its sequences with the current model. k ≥ 1: the update is split in
+        two phases with their own Adam states. First the actor-critic's update_epochs on
+        −L^policy + λv L^value − c_H H alone, on the policy inputs the rollout computed
+        (exact: the model is held fixed, so re-filtering would give the same beliefs);
+        then k epochs of the model's −λp L̂^model alone, re-filtered as ``refilter``
+        says, whose result the next rollout uses. The model then takes k instead of
+        update_epochs passes per update, and the belief is re-filtered k instead of
+        update_epochs times (BI-PPO's main cost on a GPU). It needs share_first_layer=false
+        (a shared layer would belong to both phases), a method that does not train through
+        its state (not ``dr``/``adr``), recompute_advantages never or epoch, and
+        normalize_before_update=false.
     Sizes (per seed)
       total_steps: env steps per seed (rounded down to whole updates, at least one).
       num_envs: parallel environments. unroll_length: steps per env per update.
@@ -215,6 +227,7 @@ class Config:
     seq_len: int = 32
     num_minibatches: int = 4
     update_epochs: int = 4
+    model_epochs: int = 0
 
     eval_every: int = 0
     num_eval_envs: int = 16
@@ -559,6 +572,25 @@ def validate(config: Config) -> None:
             f"seq_len={c.seq_len}; choose a seq_len that is a multiple of the window (Brax's Ant: "
             "seq_len=advantage_horizon=5), or recompute_advantages=epoch"
         )
+    if not isinstance(c.model_epochs, int) or isinstance(c.model_epochs, bool) or c.model_epochs < 0:
+        raise ConfigError(f"model_epochs={c.model_epochs!r}: must be an integer >= 0 (0 = J jointly, Algorithm 1)")
+    if c.model_epochs:
+        # Each conflict named with the value that removes it.
+        conflicts = [
+            (
+                c.share_first_layer,
+                "share_first_layer=true (a layer both phases train): set share_first_layer=false",
+            ),
+            (c.method in ("dr", "adr"), f"method={c.method!r}, whose policy loss trains its LSTM state"),
+            (c.recompute_advantages == "minibatch", "recompute_advantages='minibatch': use never or epoch"),
+            (c.normalize_before_update, "normalize_before_update=true: set it to false"),
+        ]
+        for conflict, what in conflicts:
+            if conflict:
+                raise ConfigError(
+                    f"model_epochs={c.model_epochs} trains the model apart from the actor-critic and cannot be "
+                    f"combined with {what}; or set model_epochs=0"
+                )
     if c.num_sequences % c.num_minibatches:
         raise ConfigError(
             f"num_minibatches={c.num_minibatches} does not divide the "

@@ -59,6 +59,9 @@ class Transition(NamedTuple):
     termination: jax.Array  # [] float
     truncation: jax.Array  # [] float
     imputation_sq_error: jax.Array  # mean_i (ŝ_t,i − s_t,i)², normalized units
+    # (state, extra) the actor-critic acted on, when kept (``model_epochs`` > 0: the update's
+    # actor-critic phase learns on them with the model held fixed); else None
+    policy_input: tuple[jax.Array, jax.Array] | None = None
 
 
 class EpisodeStats(NamedTuple):
@@ -136,10 +139,12 @@ def env_step(
     carry: EnvCarry,
     key,
     deterministic: bool = False,
+    keep_policy_input: bool = False,
 ):
     """One agent step in every environment. Returns (carry, (Transition [B], EpisodeStats)).
 
-    ``deterministic`` acts with the policy mean (evaluation) instead of sampling.
+    ``deterministic`` acts with the policy mean (evaluation) instead of sampling;
+    ``keep_policy_input`` stores the actor-critic's input in the transition.
     """
     k_action, k_obs, k_agent = jax.random.split(key, 3)
     inp, agent_state, out = act(agent, params, norm, setting, carry, k_agent)
@@ -175,6 +180,7 @@ def env_step(
         termination=termination,
         truncation=truncation,
         imputation_sq_error=jnp.mean((out.imputation.imputed - inp.clean_obs) ** 2, axis=-1),
+        policy_input=(out.imputation.state, out.imputation.extra) if keep_policy_input else None,
     )
     new_carry = EnvCarry(
         env_state=env_state,
@@ -200,8 +206,10 @@ def rollout(
     key,
     num_chunks: int,
     seq_len: int,
+    keep_policy_input: bool = False,
 ):
-    """num_chunks × seq_len agent steps; records the agent state at each chunk's start.
+    """num_chunks × seq_len agent steps; records the agent state at each chunk's start
+    (and with ``keep_policy_input`` the actor-critic's input at every step).
 
     Returns (carry, transitions [C, L, B, ...], start_states [C, B, ...], EpisodeStats summed).
     """
@@ -209,7 +217,7 @@ def rollout(
     def chunk(carry, chunk_key):
         start_state = carry.agent_state
         carry, (transitions, stats) = jax.lax.scan(
-            lambda c, k: env_step(env, agent, params, norm, setting, c, k),
+            lambda c, k: env_step(env, agent, params, norm, setting, c, k, keep_policy_input=keep_policy_input),
             carry,
             jax.random.split(chunk_key, seq_len),
         )

@@ -10,7 +10,9 @@ One call of ``train_fn(key, eta, sigma)`` is the whole run: ``lax.scan`` over up
   3. update_epochs passes of num_minibatches minibatches of whole sequences: the agent
      re-runs every sequence from its stored start with the *current* parameters (BI-PPO
      re-filters its beliefs: Algorithm 1, line 14) and J = −L^policy + λv L^value −
-     λp L̂^model − c_H H is minimized with Adam;
+     λp L̂^model − c_H H is minimized with Adam (``model_epochs`` > 0: first the
+     actor-critic's part alone on the rollout's own policy inputs, the model fixed, then
+     model_epochs epochs of the model's part alone, each part with its own Adam state);
   4. the observation normalizer absorbs the rollout's observed entries, and carried
      agent states are mapped to the new coordinates (``normalize_before_update``: before
      step 3, which then re-runs the batch in the new coordinates, as Brax's PPO does).
@@ -159,6 +161,12 @@ def minibatch_loss(agent: Agent, config: Config, params, batch: Batch, noise_var
     if batch.next_inp is not None:  # recompute_advantages=minibatch: GAE from this pass's own V
         advantages, targets = sequence_advantages(config, batch, jax.lax.stop_gradient(out.value))
         out = jax.tree.map(lambda x: x[:, :-1], out)  # the bootstrap step has no loss
+    return loss_terms(config, out, t, advantages, targets, key)
+
+
+def loss_terms(config: Config, out, t: Transition, advantages, targets, key: jax.Array):
+    """(terms [2], metrics) of J from the agent's outputs on a minibatch [N, L]: terms =
+    (−L^policy + λv L^value − c_H H, −λp L̂^model)."""
     log_prob = policy.distribution(out.loc, out.log_std).log_prob(t.action)
     entropy = policy.entropy(config.policy, out.loc, out.log_std, key).mean()
     advantages = losses.normalize_advantages(advantages)
@@ -180,6 +188,25 @@ def minibatch_loss(agent: Agent, config: Config, params, batch: Batch, noise_var
         clip_fraction=clip_fraction,
     )
     return terms, metrics
+
+
+def actor_critic_loss(agent: Agent, config: Config, params, batch: Batch, noise_var: jax.Array, key: jax.Array):
+    """J's actor-critic part alone, (terms [1], metrics), on the policy inputs the rollout
+    stored (``model_epochs`` > 0: the model is held fixed in this phase, so these are the
+    beliefs re-filtering would give)."""
+    act_on = jax.vmap(jax.vmap(agent.act_on, in_axes=(None, 0)), in_axes=(None, 0))  # [N, L]
+    out = act_on(params, batch.transitions.policy_input)
+    terms, metrics = loss_terms(config, out, batch.transitions, batch.advantages, batch.targets, key)
+    del metrics["model_nll"]  # the model phase's
+    return terms[:1], metrics
+
+
+def model_loss(agent: Agent, config: Config, params, batch: Batch, noise_var: jax.Array, key: jax.Array):
+    """J's model part alone, (terms [1], metrics) (``model_epochs`` > 0): −λp L̂^model on the
+    minibatch re-filtered with the current imputer parameters. The actor-critic's outputs
+    on the way are unused, and XLA drops them."""
+    terms, metrics = minibatch_loss(agent, config, params, batch, noise_var, key)
+    return terms[1:], {"model_nll": metrics["model_nll"]}
 
 
 def update_inputs(batch: Batch):
@@ -311,6 +338,17 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
     # An LSTM trains through its state, so its sequences are always unrolled whole.
     refilter_per_epoch = config.refilter == "epoch" and not agent.imputer.trains_through_state
     loss_fn = functools.partial(minibatch_loss, agent, config)
+    # model_epochs > 0: the update's two phases, each on its own part of the parameters with
+    # its own Adam state. Methods whose imputer has no parameters (no model) skip the second.
+    separate = config.model_epochs > 0
+    imputer_shapes = jax.eval_shape(agent.init, jax.random.PRNGKey(0))["imputer"]
+    model_phase = separate and bool(jax.tree.leaves(imputer_shapes))
+    act_on_batch = jax.vmap(jax.vmap(agent.act_on, in_axes=(None, 0)), in_axes=(None, 0))  # [N, L]
+
+    def init_opt_state(params):
+        if separate:
+            return {part: optimizer.init(params[part]) for part in ("actor_critic", "imputer")}
+        return optimizer.init(params)
 
     def update_normalizer(norm, transitions: Transition):
         if not config.normalize_observations:
@@ -345,13 +383,37 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         params = optax.apply_updates(params, updates)
         return (params, opt_state, noise_var), metrics
 
-    def epoch(carry, key, batch: Batch):
+    def part_sgd_step(part: str, part_loss):
+        """A gradient step of ``params[part]`` alone on ``part_loss(params, minibatch,
+        noise_var, key)``, with that part's Adam state (``model_epochs`` > 0)."""
+
+        def step(carry, inputs):
+            minibatch, key = inputs
+            params, opt_state, noise_var = carry
+            grads, metrics, metrics["grad_norm"] = gradients(
+                lambda p, *args: part_loss(params | {part: p}, *args),
+                config.max_grad_norm,
+                params[part],
+                minibatch,
+                noise_var,
+                key,
+            )
+            updates, part_state = optimizer.update(grads, opt_state[part], params[part])
+            params = params | {part: optax.apply_updates(params[part], updates)}
+            return (params, opt_state | {part: part_state}, noise_var), metrics
+
+        return step
+
+    actor_critic_step = part_sgd_step("actor_critic", functools.partial(actor_critic_loss, agent, config))
+    model_step = part_sgd_step("imputer", functools.partial(model_loss, agent, config))
+
+    def epoch(carry, key, batch: Batch, step=sgd_step):
         k_permutation, k_minibatches = jax.random.split(key)
         permutation = jax.random.permutation(k_permutation, num_sequences)
         shuffled = jax.tree.map(
             lambda x: x[permutation].reshape((config.num_minibatches, minibatch_size) + x.shape[1:]), batch
         )
-        return jax.lax.scan(sgd_step, carry, (shuffled, jax.random.split(k_minibatches, config.num_minibatches)))
+        return jax.lax.scan(step, carry, (shuffled, jax.random.split(k_minibatches, config.num_minibatches)))
 
     names = metric_names(config)
 
@@ -393,6 +455,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             k_rollout,
             num_chunks,
             config.seq_len,
+            keep_policy_input=separate,
         )
         env_carry, transitions = split_envs(env_carry), split_envs(transitions, axis=2)
         start_states = split_envs(start_states, axis=1)
@@ -437,9 +500,12 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             The whole batch is re-run forward (for BI: re-filtered) from its stored start
             states, and the bootstrap value too, then GAE as after the rollout.
             """
-            _, out = jax.vmap(agent.replay, in_axes=(None, 0, 0, None))(
-                params, batch.start_state, batch.transitions.inp, noise_var
-            )
+            if separate:  # the actor-critic phase: the model is fixed, the stored inputs hold
+                out = act_on_batch(params, batch.transitions.policy_input)
+            else:
+                _, out = jax.vmap(agent.replay, in_axes=(None, 0, 0, None))(
+                    params, batch.start_state, batch.transitions.inp, noise_var
+                )
             fresh_bootstrap = bootstrap_value(agent, params, update_norm, state.setting, env_carry, k_bootstrap)
             values = jax.lax.stop_gradient(from_sequences(out.value))
             adv, tgt = advantages_and_targets(values, jax.lax.stop_gradient(fresh_bootstrap))
@@ -480,11 +546,38 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
                 epoch_batch = refiltered(carry[0], epoch_batch, noise_var)
             return epoch(carry, key, epoch_batch)
 
-        (params, opt_state, _), sgd_metrics = jax.lax.scan(
-            run_epoch,
-            (state.params, state.opt_state, noise_var),
-            jax.random.split(k_epochs, config.update_epochs),
-        )
+        def run_actor_critic_epoch(carry, key):  # model_epochs > 0, phase 1
+            epoch_batch = batch
+            if config.recompute_advantages == "epoch":
+                epoch_batch = with_fresh_advantages(carry[0], epoch_batch, noise_var)
+            return epoch(carry, key, epoch_batch, actor_critic_step)
+
+        def run_model_epoch(carry, key):  # model_epochs > 0, phase 2
+            epoch_batch = refiltered(carry[0], batch, noise_var) if refilter_per_epoch else batch
+            return epoch(carry, key, epoch_batch, model_step)
+
+        carry = (state.params, state.opt_state, noise_var)
+        if not separate:
+            carry, sgd_metrics = jax.lax.scan(run_epoch, carry, jax.random.split(k_epochs, config.update_epochs))
+            sgd_metrics = {name: jnp.mean(value) for name, value in sgd_metrics.items()}
+        else:
+            # Both phases shuffle from the joint update's epoch keys: the actor-critic's epochs
+            # are the joint ones, and so are the model's when model_epochs = update_epochs.
+            carry, ac_metrics = jax.lax.scan(
+                run_actor_critic_epoch, carry, jax.random.split(k_epochs, config.update_epochs)
+            )
+            sgd_metrics = {name: jnp.mean(value) for name, value in ac_metrics.items()}
+            sgd_metrics["model_nll"] = jnp.zeros(())  # no model: no model loss, as in joint updates
+            if model_phase:
+                carry, model_metrics = jax.lax.scan(
+                    run_model_epoch, carry, jax.random.split(k_epochs, config.model_epochs)
+                )
+                sgd_metrics["model_nll"] = jnp.mean(model_metrics["model_nll"])
+                # √(mean ‖∇ actor-critic‖² + mean ‖∇ model‖²): the joint ‖∇J‖ when each phase
+                # takes one step, as the two parts' gradients are disjoint
+                squares = [jnp.mean(m["grad_norm"] ** 2) for m in (ac_metrics, model_metrics)]
+                sgd_metrics["grad_norm"] = jnp.sqrt(squares[0] + squares[1])
+        params, opt_state, _ = carry
 
         norm = update_norm
         if not config.normalize_before_update:
@@ -498,7 +591,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         last_return = jnp.where(
             episodes.count > 0, episodes.return_sum / jnp.maximum(episodes.count, 1.0), state.last_return
         )
-        metrics = {name: jnp.mean(value) for name, value in sgd_metrics.items()}
+        metrics = dict(sgd_metrics)
         metrics.update(
             env_steps=update * config.steps_per_update,
             episode_return=last_return,
@@ -537,7 +630,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         params = agent.init(k_params)
         return TrainState(
             params=params,
-            opt_state=optimizer.init(params),
+            opt_state=init_opt_state(params),
             norm=normalization.init_stats(obs_dim),
             env=split_envs(reset(env, agent, params, k_env, config.num_envs, setting)),
             setting=setting,

@@ -33,16 +33,20 @@ oracle brax_s1 $BRAX --set seed=1 &
 [ "${NORMBEFORE:-1}" = 1 ] && oracle brax_normbefore_s0 $BRAX --set normalize_before_update=true &
 # BI-PPO under 30% MAR with the same choices, to 20M (its sequences of 20 steps hold whole
 # 5-step GAE windows, as recompute_advantages=minibatch needs).
+# Session 18: BI_NAME=bi_me1_s0 BI_ARGS="--set model_epochs=1" runs BI-PPO on the preset with
+# the update's two phases instead (issue 5's throughput lever; the preset's 16-step sequences).
+BI_NAME=${BI_NAME:-bi_brax_s0}
+BI_ARGS=${BI_ARGS:---bi-seq-len 20 $BRAX}
 if [ "${BI:-1}" = 1 ]; then  # BI=0 leaves it out
-  mkdir -p "$OUT/bi_brax_s0"
+  mkdir -p "$OUT/$BI_NAME"
   # shellcheck disable=SC2086
   XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-0.2} timeout ${LIMIT:-560} python3 -u -m experiments.brax_reference \
-    --steps 20000000 --eval-every 10 --only bi --bi-seq-len 20 --out "$OUT/bi_brax_s0" \
-    $BRAX > "$OUT/bi_brax_s0/log.txt" 2>&1
-  echo "bi_brax_s0 rc $? at $(( $(date +%s) - T0 )) s" >> "$OUT/timeline.txt"
+    --steps 20000000 --eval-every 10 --only bi --out "$OUT/$BI_NAME" \
+    $BI_ARGS > "$OUT/$BI_NAME/log.txt" 2>&1
+  echo "$BI_NAME rc $? at $(( $(date +%s) - T0 )) s" >> "$OUT/timeline.txt"
 fi
 wait
-for d in brax_s0 brax_s1 brax_normbefore_s0 bi_brax_s0; do
+for d in brax_s0 brax_s1 brax_normbefore_s0 "$BI_NAME"; do
   echo "== $d"; grep -v -i warn "$OUT/$d/log.txt" | grep -E "eval|ERROR|oracle|Error" | tail -n 4
   [ -f "$OUT/$d/summary.json" ] && python3 -c "import json,sys; r=json.load(open(sys.argv[1]))['runs'][0]; print({k: r.get(k) for k in ('steps_per_s','compile_s','final_reward','best_reward','env_steps','error')})" "$OUT/$d/summary.json"
 done

@@ -1,0 +1,98 @@
+"""``model_epochs``: the update split into an actor-critic phase and a model phase.
+
+Without a shared first layer the model's gradient reaches only the imputer's parameters and
+the actor-critic's only the actor-critic's (the policy sees the belief under a
+stop-gradient), and Adam is elementwise. Two exact consequences are checked:
+
+- with one gradient step per update (one epoch, one minibatch) the joint step sees the
+  rollout's beliefs, so splitting it in two phases must train identically, update after
+  update: this checks the stored policy inputs (their alignment after the shuffle), the
+  actor-critic phase's loss and V for recomputed advantages, and the two Adam states;
+- the model's trajectory never depends on the actor-critic, so after one update with as
+  many model epochs as epochs (the phases shuffle alike) the model must equal the joint
+  update's, while the actor-critic, trained on fixed instead of re-filtered beliefs, differs.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+import pytest
+
+from bippo_jax.config import ConfigError, make_config
+from bippo_jax.train import make_train
+
+LOSSES = ("policy_objective", "value_loss", "model_nll", "approx_kl", "grad_norm")
+BASE = dict(
+    env="inverted_pendulum",
+    backend="spring",
+    method="bi",
+    mechanism="mar",
+    eta=0.3,
+    num_envs=16,
+    unroll_length=32,
+    seq_len=8,
+    num_minibatches=4,
+    share_first_layer=False,
+)
+
+
+def run(**overrides):
+    return _run(make_config(BASE | overrides))
+
+
+@functools.cache
+def _run(config):
+    state, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(5))
+    return state, jax.tree.map(np.asarray, metrics)
+
+
+def assert_close(a, b, err_msg=""):
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6, err_msg=err_msg), a, b)
+
+
+def test_one_step_per_update_trains_as_the_joint_update():
+    layout = dict(total_steps=3 * 16 * 32, update_epochs=1, num_minibatches=1, recompute_advantages="epoch")
+    (joint, joint_metrics), (split, split_metrics) = run(**layout), run(**layout, model_epochs=1)
+    for name in LOSSES:
+        assert_close(split_metrics[name], joint_metrics[name], err_msg=name)
+    assert_close(split.params, joint.params)
+    assert set(split.opt_state) == {"actor_critic", "imputer"}  # one Adam state per phase
+
+
+def test_model_phase_trains_the_model_as_the_joint_update():
+    layout = dict(total_steps=16 * 32, update_epochs=2)
+    (joint, joint_metrics), (split, split_metrics) = run(**layout), run(**layout, model_epochs=2)
+    assert_close(split.params["imputer"], joint.params["imputer"])
+    assert_close(split_metrics["model_nll"], joint_metrics["model_nll"], err_msg="model_nll")
+    # the actor-critic learned on the rollout's beliefs, not on ones re-filtered as the model moved
+    differs = jax.tree.map(
+        lambda x, y: not np.allclose(x, y, rtol=1e-6, atol=0),
+        split.params["actor_critic"],
+        joint.params["actor_critic"],
+    )
+    assert any(jax.tree.leaves(differs))
+    for name in LOSSES:
+        assert np.all(np.isfinite(split_metrics[name])), name
+
+
+@pytest.mark.parametrize(
+    "overrides, named",
+    [
+        (dict(share_first_layer=True), "share_first_layer=true"),
+        (dict(method="dr"), "method='dr'"),
+        (dict(recompute_advantages="minibatch", advantage_horizon=4), "recompute_advantages='minibatch'"),
+        (dict(normalize_before_update=True), "normalize_before_update=true"),
+    ],
+)
+def test_model_epochs_conflicts_are_named(overrides, named):
+    with pytest.raises(ConfigError, match=f"model_epochs=1 trains the model apart .* with {named}"):
+        make_config(BASE | dict(model_epochs=1) | overrides)
+
+
+def test_model_epochs_must_be_a_non_negative_integer():
+    with pytest.raises(ConfigError, match=r"model_epochs=-1: must be an integer >= 0"):
+        make_config(BASE | dict(model_epochs=-1))
+    assert make_config(BASE | {"model_epochs": "2"}).model_epochs == 2  # the command line's strings
