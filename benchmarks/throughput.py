@@ -26,7 +26,8 @@ with JAX's persistent compilation cache in a fresh folder of this process unless
   trainer's shapes: one rollout's filtering (num_envs × unroll_length steps, forward) and
   one update's re-filtering (update_epochs × num_minibatches gradients of the model loss
   over the trainer's minibatch of sequences). Steps/s = filtered steps / s.
-- BI's ``filter_share`` = (filter rollout time + filter update time) / BI's time per update;
+- BI's ``filter_share`` = (filter rollout time + filter update time) / BI's time per update
+  (a ``bi:model_epochs=k`` row re-filters in k of the update_epochs epochs: its update time × k / update_epochs);
   ``filter_share_vs_ref`` = 1 − steps/s(bi) / steps/s(ref), ref = ``zero`` if measured
   (the same trainer and networks without the belief), else the oracle ``ppo``.
 
@@ -196,10 +197,13 @@ class Bench:
         share = {}
         match = dict(env=bi["env"], num_envs=bi["num_envs"], obs_dim=bi["obs_dim"])
         rollout, update = self.lookup("bi_filter_rollout", **match), self.lookup("bi_filter_update", **match)
-        # the isolated filter rows re-filter per minibatch (refilter=minibatch)
+        # the isolated filter rows re-filter per minibatch (refilter=minibatch), in each of
+        # update_epochs epochs; with model_epochs = k > 0 the update re-filters in k epochs
         if rollout and update and bi["config"]["refilter"] == "minibatch":
             per_update_s = bi["config"]["num_envs"] * bi["config"]["unroll_length"] / bi["steps_per_s"]
-            share["filter_share"] = (rollout["run_s"] + update["run_s"]) / per_update_s
+            epochs = bi["config"].get("model_epochs", 0) or bi["config"]["update_epochs"]
+            update_s = update["run_s"] * epochs / update["config"]["update_epochs"]
+            share["filter_share"] = (rollout["run_s"] + update_s) / per_update_s
         for ref_name in ("zero", "ppo"):
             ref = self.lookup(ref_name, env=bi["env"], num_envs=bi["num_envs"], num_seeds=1)
             if ref:
