@@ -62,6 +62,20 @@ def test_bi_reports_its_filter_share(result):
     assert bi["filter_share_ref"] == "ppo" and bi["filter_share_vs_ref"] < 1
 
 
+def test_filter_share_of_a_model_epochs_row_counts_its_refiltered_epochs():
+    """A ``bi:model_epochs=k`` row re-filters in k of the 4 epochs the filter row timed."""
+    bench = throughput.Bench(throughput.TINY_SIZES, ["bi"], brax=False, time_budget=None)
+    where = dict(env="ant", num_envs=8, obs_dim=27)
+    bench.memo[("bi_filter",)] = [
+        dict(name="bi_filter_rollout", run_s=0.1, **where),
+        dict(name="bi_filter_update", run_s=0.8, config={"update_epochs": 4}, **where),
+    ]
+    config = dict(num_envs=8, unroll_length=10, update_epochs=4, refilter="minibatch")
+    for model_epochs, filter_s in ((0, 0.1 + 0.8), (1, 0.1 + 0.2)):
+        bi = dict(where, steps_per_s=80.0, config=config | dict(model_epochs=model_epochs))  # 1 s per update
+        assert bench._filter_share(bi)["filter_share"] == pytest.approx(filter_s)
+
+
 def test_compile_probe_names_a_bad_override_before_compiling():
     from benchmarks import compile_probe
     from bippo_jax.config import ConfigError
