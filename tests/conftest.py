@@ -26,6 +26,7 @@ SLOWEST_FIRST = (
     "test_baselines_train.py",
     "test_throughput.py",
     "test_data_parallel.py",
+    "test_model_epochs.py",
 )
 
 
