@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import optax
 
 from bippo_jax import corruption, losses, normalization, parallel, policy
-from bippo_jax.agent import Agent
+from bippo_jax.agent import Agent, AgentOutput
 from bippo_jax.config import Config, validate
 from bippo_jax.envs import make_env, observation_size
 from bippo_jax.methods import make_imputer
@@ -194,11 +194,15 @@ def actor_critic_loss(agent: Agent, config: Config, params, batch: Batch, noise_
     """J's actor-critic part alone, (terms [1], metrics), on the policy inputs the rollout
     stored (``model_epochs`` > 0: the model is held fixed in this phase, so these are the
     beliefs re-filtering would give)."""
-    act_on = jax.vmap(jax.vmap(agent.act_on, in_axes=(None, 0)), in_axes=(None, 0))  # [N, L]
-    out = act_on(params, batch.transitions.policy_input)
+    out = act_on_stored(agent, params, batch.transitions.policy_input)
     terms, metrics = loss_terms(config, out, batch.transitions, batch.advantages, batch.targets, key)
     del metrics["model_nll"]  # the model phase's
     return terms[:1], metrics
+
+
+def act_on_stored(agent: Agent, params, policy_input) -> AgentOutput:
+    """π and V on the policy inputs the rollout stored, [N, L, ...] (the imputer not run)."""
+    return jax.vmap(jax.vmap(agent.act_on, in_axes=(None, 0)), in_axes=(None, 0))(params, policy_input)
 
 
 def model_loss(agent: Agent, config: Config, params, batch: Batch, noise_var: jax.Array, key: jax.Array):
@@ -343,7 +347,6 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
     separate = config.model_epochs > 0
     imputer_shapes = jax.eval_shape(agent.init, jax.random.PRNGKey(0))["imputer"]
     model_phase = separate and bool(jax.tree.leaves(imputer_shapes))
-    act_on_batch = jax.vmap(jax.vmap(agent.act_on, in_axes=(None, 0)), in_axes=(None, 0))  # [N, L]
 
     def init_opt_state(params):
         if separate:
@@ -501,7 +504,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             states, and the bootstrap value too, then GAE as after the rollout.
             """
             if separate:  # the actor-critic phase: the model is fixed, the stored inputs hold
-                out = act_on_batch(params, batch.transitions.policy_input)
+                out = act_on_stored(agent, params, batch.transitions.policy_input)
             else:
                 _, out = jax.vmap(agent.replay, in_axes=(None, 0, 0, None))(
                     params, batch.start_state, batch.transitions.inp, noise_var
