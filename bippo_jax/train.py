@@ -345,8 +345,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
     # model_epochs > 0: the update's two phases, each on its own part of the parameters with
     # its own Adam state. Methods whose imputer has no parameters (no model) skip the second.
     separate = config.model_epochs > 0
-    imputer_shapes = jax.eval_shape(agent.init, jax.random.PRNGKey(0))["imputer"]
-    model_phase = separate and bool(jax.tree.leaves(imputer_shapes))
+    model_phase = separate and bool(jax.tree.leaves(jax.eval_shape(agent.init, jax.random.PRNGKey(0))["imputer"]))
 
     def init_opt_state(params):
         if separate:
@@ -376,39 +375,33 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         env_carry = env_carry._replace(agent_state=renormalize_states(env_carry.agent_state, old, new))
         return transitions._replace(inp=inp), start_states, env_carry
 
-    def sgd_step(carry, inputs):
-        minibatch, key = inputs
-        params, opt_state, noise_var = carry
-        grads, metrics, metrics["grad_norm"] = gradients(
-            loss_fn, config.max_grad_norm, params, minibatch, noise_var, key
-        )
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        params = optax.apply_updates(params, updates)
-        return (params, opt_state, noise_var), metrics
-
-    def part_sgd_step(part: str, part_loss):
-        """A gradient step of ``params[part]`` alone on ``part_loss(params, minibatch,
-        noise_var, key)``, with that part's Adam state (``model_epochs`` > 0)."""
+    def sgd_step_on(part: str | None, part_loss):
+        """A gradient step of ``params[part]`` (None: all parameters) on ``part_loss(params,
+        minibatch, noise_var, key)``, with that part's Adam state (``model_epochs`` > 0 keeps
+        one per part; the joint update one for all)."""
+        own = lambda tree: tree if part is None else tree[part]  # noqa: E731
+        with_own = lambda tree, value: value if part is None else tree | {part: value}  # noqa: E731
 
         def step(carry, inputs):
             minibatch, key = inputs
             params, opt_state, noise_var = carry
             grads, metrics, metrics["grad_norm"] = gradients(
-                lambda p, *args: part_loss(params | {part: p}, *args),
+                lambda p, *args: part_loss(with_own(params, p), *args),
                 config.max_grad_norm,
-                params[part],
+                own(params),
                 minibatch,
                 noise_var,
                 key,
             )
-            updates, part_state = optimizer.update(grads, opt_state[part], params[part])
-            params = params | {part: optax.apply_updates(params[part], updates)}
-            return (params, opt_state | {part: part_state}, noise_var), metrics
+            updates, own_state = optimizer.update(grads, own(opt_state), own(params))
+            params = with_own(params, optax.apply_updates(own(params), updates))
+            return (params, with_own(opt_state, own_state), noise_var), metrics
 
         return step
 
-    actor_critic_step = part_sgd_step("actor_critic", functools.partial(actor_critic_loss, agent, config))
-    model_step = part_sgd_step("imputer", functools.partial(model_loss, agent, config))
+    sgd_step = sgd_step_on(None, loss_fn)
+    actor_critic_step = sgd_step_on("actor_critic", functools.partial(actor_critic_loss, agent, config))
+    model_step = sgd_step_on("imputer", functools.partial(model_loss, agent, config))
 
     def epoch(carry, key, batch: Batch, step=sgd_step):
         k_permutation, k_minibatches = jax.random.split(key)
