@@ -131,7 +131,7 @@ class Protocol(NamedTuple):
     run: Callable[..., ProtocolResult]  # jitted (key, eta=None, sigma=None) -> ProtocolResult
     env: Any
     agent: Agent
-    num_chunks: int  # chunks of eval_every updates; finish trains the num_updates % eval_every left
+    num_chunks: int  # chunks of eval_every updates, the last holding num_updates % eval_every if not 0
     init: Callable[..., ProtocolCarry]  # (key, eta=None, sigma=None) -> ProtocolCarry
     chunk: Callable[..., tuple[ProtocolCarry, ChunkRecord]]  # (carry, key, index) -> (carry, record)
     finish: Callable[..., ProtocolResult]  # (carry, key, records [num_chunks]) -> ProtocolResult
@@ -162,14 +162,20 @@ def make_protocol(
         raise ConfigError(f"episodes={num_episodes!r}: must be a positive integer")
     trainer = make_trainer(dataclasses.replace(config, eval_every=0), progress_fn)
     env, agent = trainer.env, trainer.agent
-    num_chunks, rest = divmod(config.num_updates, config.eval_every)
+    every = config.eval_every
+    num_full, rest = divmod(config.num_updates, every)
+    num_chunks = num_full + (rest > 0)
 
     def eval_key(key, index):
-        # Chunk i's evaluation key, and the rest's (index num_chunks), whatever the loop that asks.
-        return jax.random.split(jax.random.fold_in(key, 2), num_chunks + 1)[index]
+        # Chunk i's evaluation key, whatever the loop that asks (num_full + 1 keys: the keys
+        # of the versions that trained a last, shorter chunk as a program of its own).
+        return jax.random.split(jax.random.fold_in(key, 2), num_full + 1)[index]
 
-    def train_chunk(carry: ProtocolCarry, key, num_updates: int) -> tuple[ProtocolCarry, ChunkRecord]:
-        state, metrics = trainer.run(carry.state, num_updates)
+    def train_chunk(carry: ProtocolCarry, key, index) -> tuple[ProtocolCarry, ChunkRecord]:
+        # With a shorter last chunk every chunk runs eval_every update slots, of which the
+        # last chunk fills `rest`: one compiled update (and evaluation) serves them all.
+        num_active = jnp.minimum(every, config.num_updates - index * every) if rest else None
+        state, metrics = trainer.run(carry.state, every, None, num_active)
         score = evaluate(
             env,
             agent,
@@ -191,15 +197,12 @@ def make_protocol(
         )
 
     def chunk(carry: ProtocolCarry, key: jax.Array, index) -> tuple[ProtocolCarry, ChunkRecord]:
-        return train_chunk(carry, eval_key(key, index), config.eval_every)
+        return train_chunk(carry, eval_key(key, index), index)
 
     def finish(carry: ProtocolCarry, key: jax.Array, records: ChunkRecord) -> ProtocolResult:
-        metrics = {k: v.reshape((num_chunks * config.eval_every,)) for k, v in records.metrics.items()}
+        # [chunks, eval_every] -> [num_updates]: the last chunk's unfilled slots dropped
+        metrics = {k: v.reshape((num_chunks * every,))[: config.num_updates] for k, v in records.metrics.items()}
         scores, updates = records.eval_return, records.eval_update
-        if rest:
-            carry, tail = train_chunk(carry, eval_key(key, num_chunks), rest)
-            metrics = {k: jnp.concatenate([metrics[k], tail.metrics[k]]) for k in metrics}
-            scores, updates = jnp.append(scores, tail.eval_return), jnp.append(updates, tail.eval_update)
         k_execute = jax.random.fold_in(key, 1)
         episodes = execute(
             env,

@@ -50,10 +50,11 @@ class _Relay:
 
 @dataclasses.dataclass(frozen=True)
 class Programs:
-    """The jitted pieces of one config, vmapped over seeds: ``init(keys)`` and ``run(state, n, first_update)``."""
+    """The jitted pieces of one config, vmapped over seeds: ``init(keys)`` and
+    ``run(state, n, first_update, num_active=None)``."""
 
     init: Callable[[jax.Array], TrainState]
-    run: Callable[..., tuple[TrainState, dict[str, jax.Array]]]  # (state, n, first_update)
+    run: Callable[..., tuple[TrainState, dict[str, jax.Array]]]  # (state, n, first_update, num_active=None)
     relay: _Relay
     agent: Agent
 
@@ -69,9 +70,13 @@ def program_config(config: Config) -> Config:
 def programs(config: Config) -> Programs:
     relay = _Relay()
     trainer = make_trainer(config, progress_fn=relay)
-    # ``first`` (the update the chunk starts after) is shared by the seeds: unbatched, so the
-    # evaluation's cond is not turned into a select that evaluates after every update.
-    run = jax.jit(lambda state, n, first: jax.vmap(lambda s: trainer.run(s, n, first))(state), static_argnums=1)
+    # ``first`` (the update the chunk starts after) and ``num_active`` (the updates it runs, of
+    # its n slots) are shared by the seeds: unbatched, so the evaluation's and the slots' conds
+    # are not turned into selects that run every branch.
+    run = jax.jit(
+        lambda state, n, first, num_active=None: jax.vmap(lambda s: trainer.run(s, n, first, num_active))(state),
+        static_argnums=1,
+    )
     return Programs(init=jax.jit(jax.vmap(trainer.init)), run=run, relay=relay, agent=trainer.agent)
 
 
@@ -105,9 +110,9 @@ class _Worker:
         return self._result["value"]
 
 
-def _compute(program: Callable[..., Any], state: TrainState, first_update: jax.Array) -> Any:
+def _compute(program: Callable[..., Any], *args: Any) -> Any:
     """One chunk, returned once its results are computed (not merely dispatched)."""
-    return jax.block_until_ready(program(state, first_update))
+    return jax.block_until_ready(program(*args))
 
 
 def chunk_sizes(start: int, num_updates: int, every: int) -> list[int]:
@@ -216,11 +221,15 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
         if config.tensorboard:
             board = run_io.TensorBoard(run_dir, purge_step=run.update * config.steps_per_update + 1)
 
+        # A last, shorter chunk runs in the same program as the others, in its first slots: one
+        # compile of the update instead of two.
+        slots, ragged = max(sizes), len(set(sizes)) > 1
+
         def compile_all():
             if run.state is None:
                 run.state = program.init(keys)
             first = jnp.int32(run.update)
-            return {n: program.run.lower(run.state, n, first).compile() for n in set(sizes)}
+            return program.run.lower(run.state, slots, first, *([jnp.int32(slots)] if ragged else [])).compile()
 
         print(
             f"compiling the training program (chunks of {'/'.join(map(str, sorted(set(sizes))))} updates; "
@@ -238,9 +247,10 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
         start = time.perf_counter()
         for n in sizes:
             first = run.update + 1
-            busy = _Worker(functools.partial(_compute, compiled[n], run.state, jnp.int32(run.update)))
+            args = (run.state, jnp.int32(run.update)) + ((jnp.int32(n),) if ragged else ())
+            busy = _Worker(functools.partial(_compute, compiled, *args))
             (new_state, metrics), interrupted = _wait_or_finish(busy, first, first + n - 1)
-            metrics = {k: np.asarray(v) for k, v in metrics.items()}
+            metrics = {k: np.asarray(v)[:, :n] for k, v in metrics.items()}  # [seeds, n]: the slots run
             run.history = _concat(run.history, metrics)
             run.write_metrics()
             if board is not None:

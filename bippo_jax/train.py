@@ -310,7 +310,7 @@ class Trainer(NamedTuple):
     """The training program in pieces (see ``make_trainer``)."""
 
     init: Callable[..., TrainState]  # (key, eta=None, sigma=None) -> TrainState
-    # (state, n, first_update=None) -> (state, [n] metrics)
+    # (state, n, first_update=None, num_active=None) -> (state, [n] metrics)
     run: Callable[..., tuple[TrainState, dict[str, jax.Array]]]
     agent: Agent
     env: Any
@@ -318,10 +318,13 @@ class Trainer(NamedTuple):
 
 def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] | None = None) -> Trainer:
     """Builds the jitted pieces ``init(key, eta=None, sigma=None) -> TrainState`` and
-    ``run(state, n, first_update=None) -> (state after n more updates, metrics)`` (``n``
-    static). ``first_update`` is ``state.update`` given separately: when the state is
-    vmapped (seeds) but the number is not, the evaluation schedule stays unbatched and
-    evaluations run only when due (see ``maybe_evaluate``); it must equal ``state.update``.
+    ``run(state, n, first_update=None, num_active=None) -> (state after n more updates,
+    metrics)`` (``n`` static). ``first_update`` is ``state.update`` given separately: when the
+    state is vmapped (seeds) but the number is not, the evaluation schedule stays unbatched
+    and evaluations run only when due (see ``maybe_evaluate``); it must equal ``state.update``.
+    ``num_active`` (a traced int, unbatched like ``first_update``): only the first
+    ``num_active`` of the ``n`` updates run, the rest leave the state as it is and report
+    zeros, so one compiled ``run`` serves chunks of any length up to ``n``.
 
     ``metrics`` maps each name in ``metric_names(config)`` to an array [n]. ``eta`` and
     ``sigma`` default to the config's values and may be traced (vmapped) arrays.
@@ -638,11 +641,24 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             discounted_return=split_envs(jnp.zeros((config.num_envs,))),
         )
 
-    def run_updates(state: TrainState, num_updates: int, first_update=None):
-        if first_update is None:
-            return jax.lax.scan(update_step, state, None, length=num_updates)
-        schedule = first_update + 1 + jnp.arange(num_updates, dtype=jnp.int32)
-        return jax.lax.scan(update_step, state, schedule)
+    def run_updates(state: TrainState, num_updates: int, first_update=None, num_active=None):
+        schedule = None if first_update is None else first_update + 1 + jnp.arange(num_updates, dtype=jnp.int32)
+        if num_active is None:
+            return jax.lax.scan(update_step, state, schedule, length=num_updates)
+        # Slots from num_active on pass the state through with zero metrics, so chunks of every
+        # length up to num_updates share one compiled program (a last, shorter chunk would
+        # otherwise compile the whole update a second time). num_active is shared by vmapped
+        # runs (unbatched), so the cond stays a branch, not a select that runs every update.
+        skipped = jax.tree.map(
+            lambda x: jnp.zeros(x.shape, x.dtype),
+            jax.eval_shape(update_step, state, None if schedule is None else schedule[0])[1],
+        )
+
+        def slot_step(state: TrainState, slot_and_schedule):
+            slot, scheduled_update = slot_and_schedule
+            return jax.lax.cond(slot < num_active, update_step, lambda s, _: (s, skipped), state, scheduled_update)
+
+        return jax.lax.scan(slot_step, state, (jnp.arange(num_updates, dtype=jnp.int32), schedule))
 
     return Trainer(
         init=jax.jit(init_state),

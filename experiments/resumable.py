@@ -6,6 +6,8 @@ device call allows (10 minutes), and a call cut by its time limit returns nothin
 
     init   -> chunk, chunk, ..., chunk (``eval_every`` updates and an evaluation each) -> finish
 
+(the last chunk may hold fewer updates: one compiled chunk serves every chunk).
+
 With a ``state_dir`` it saves the grid's whole carry after every chunk through
 ``bippo_jax.checkpoint`` (atomic and checksummed: a process killed mid-save keeps the previous
 chunk's state). The carry holds the networks, the optimizer, the normalizer, the environments,
@@ -115,7 +117,7 @@ def run_grid(
                 "give another state folder or remove it"
             )
     compiled_init = init.lower(keys, etas, sigmas).compile() if saved is None else None  # resumed: not needed
-    compiled_chunk = chunk.lower(carry_shape, keys, index_shape).compile() if num_chunks else None
+    compiled_chunk = chunk.lower(carry_shape, keys, index_shape).compile()
     compiled_finish = finish.lower(carry_shape, keys, records_shape).compile()
     compile_s = time.perf_counter() - start
     log(f"compiled {keys.shape[0]} runs in {compile_s:.1f} s")
@@ -158,11 +160,9 @@ def run_grid(
                     metrics=_record_arrays(records),
                     keep=1,
                 )
-        if out_of_time():  # finish trains the rest of the updates and executes: about a chunk
+        if out_of_time():  # finish executes the best parameters: less than a chunk
             log(f"paused after chunk {done} of {num_chunks}: the finish would end past the deadline")
             return GridRun(None, compile_s, run_s, done, num_chunks)
-        if records is None:  # no full chunk (num_updates < eval_every): empty records
-            records = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), records_shape)
         begin = time.perf_counter()
         result = jax.device_get(compiled_finish(carry, keys, records))
         run_s += time.perf_counter() - begin

@@ -35,13 +35,13 @@ ARGS = dict(
     seq_len=8,
     num_minibatches=1,
     update_epochs=1,
-    total_steps=6 * 32,  # 6 updates, in chunks of 2
+    total_steps=7 * 32,  # 7 updates, in chunks of 2 and a last one of 1 (the same compiled program)
     episode_length=20,
     checkpoint_every=2,
     keep_checkpoints=10,
     log_every=1,
 )
-NUM_UPDATES = 6
+NUM_UPDATES = 7
 
 
 def cli(out_dir, **extra) -> int:
@@ -85,9 +85,9 @@ def abstract_state():
 
 def test_run_folder_holds_checkpoints_sidecars_tensorboard_and_summary(uninterrupted):
     found = checkpoint.list_checkpoints(uninterrupted)
-    assert [c.update for c in found] == [2, 4, 6]
+    assert [c.update for c in found] == [2, 4, 6, NUM_UPDATES]
     meta = checkpoint.read_meta(found[-1].path)
-    assert meta["update"] == 6 and meta["config"]["num_envs"] == 4 and meta["config"]["checkpoint_every"] == 2
+    assert meta["update"] == NUM_UPDATES and meta["config"]["num_envs"] == 4 and meta["config"]["checkpoint_every"] == 2
     assert set(meta["sha256"]) >= {"metrics.npz"} and any(p.startswith("state/") for p in meta["sha256"])
     events = [f for f in os.listdir(uninterrupted) if f.startswith("events.out.tfevents")]
     assert events and os.path.getsize(os.path.join(uninterrupted, events[0])) > 1000
@@ -119,7 +119,7 @@ def test_killed_run_resumes_to_the_uninterrupted_result_bit_for_bit(uninterrupte
     assert main([f"resume={killed}"]) == 0
     assert read(os.path.join(killed, "metrics.csv")) == read(os.path.join(uninterrupted, "metrics.csv"))
     assert read(os.path.join(killed, "params.msgpack")) == read(os.path.join(uninterrupted, "params.msgpack"))
-    assert [c.update for c in checkpoint.list_checkpoints(killed)] == [2, 4, 6]
+    assert [c.update for c in checkpoint.list_checkpoints(killed)] == [2, 4, 6, NUM_UPDATES]
     assert not any(".tmp-" in n for n in os.listdir(checkpoint.checkpoint_dir(killed)))
 
 

@@ -78,9 +78,9 @@ def test_protocol_evaluates_after_every_chunk_and_keeps_the_first_best(result):
 
 def test_a_grid_paused_and_resumed_gives_what_the_one_program_gives(protocol, result, tmp_path):
     """experiments.resumable: the protocol's stages as a host loop, paused after chunk 1 of
-    2 (the clock passes the deadline during chunk 1), its carry saved and restored, then
-    finished: everything ``Protocol.run`` returns, the environments' and beliefs' carry
-    included."""
+    3 (the clock passes the deadline during chunk 1), its carry saved and restored, then
+    finished, the last chunk's one update included: everything ``Protocol.run`` returns, the
+    environments' and beliefs' carry included."""
     from experiments.resumable import GridStateError, run_grid
 
     keys, out = result
@@ -93,11 +93,11 @@ def test_a_grid_paused_and_resumed_gives_what_the_one_program_gives(protocol, re
             now[0] = 2.0  # past the deadline below
 
     paused = run_grid(*args, state_dir=state_dir, identity=identity, deadline=1.0, clock=lambda: now[0], log=log)
-    assert paused.result is None and (paused.chunks_done, paused.num_chunks) == (1, 2)
+    assert paused.result is None and (paused.chunks_done, paused.num_chunks) == (1, 3)
     with pytest.raises(GridStateError, match="another program"):
         run_grid(*args, state_dir=state_dir, identity={"program": "other", "runs": 2})
     resumed = run_grid(*args, state_dir=state_dir, identity=identity)
-    assert resumed.chunks_done == 2 and resumed.run_s > 0
+    assert resumed.chunks_done == 3 and resumed.run_s > 0
     got, want = jax.tree_util.tree_leaves_with_path(resumed.result), jax.tree_util.tree_leaves_with_path(out)
     assert [p for p, _ in got] == [p for p, _ in want]
     for (path, a), (_, b) in zip(got, want, strict=True):
