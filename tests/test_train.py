@@ -109,15 +109,17 @@ def _count_conds(jaxpr) -> int:
     return sum(eqn.primitive.name == "cond" for eqn in equations(jaxpr))
 
 
-def test_vmapped_training_evaluates_only_when_due(config):
+def test_vmapped_training_evaluates_and_skips_updates_only_when_due(config):
     """Under vmap over seeds the evaluation stays a cond on an unbatched update number (a
-    batched one turns it into a select that evaluates after every update)."""
+    batched one turns it into a select that evaluates after every update), and so does the
+    cond that skips the slots past ``num_active`` (a select would run every slot's update)."""
     from bippo_jax.train import make_trainer
 
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     trainer = make_trainer(config)
     state = jax.eval_shape(jax.vmap(trainer.init), keys)
-    scheduled = jax.make_jaxpr(jax.vmap(lambda s: trainer.run(s, 2, 0)))(state).jaxpr
+    scheduled = jax.make_jaxpr(jax.vmap(lambda s: trainer.run(s, 2, 0, jnp.int32(1))))(state).jaxpr
     batched = jax.make_jaxpr(jax.vmap(lambda s: trainer.run(s, 2)))(state).jaxpr
-    # With a batched update number the evaluation's cond became a select: one cond fewer.
-    assert _count_conds(scheduled) == _count_conds(batched) + 1
+    # With a batched update number the evaluation's cond became a select, and without
+    # num_active there is no slot cond: two conds fewer.
+    assert _count_conds(scheduled) == _count_conds(batched) + 2
