@@ -222,14 +222,17 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
             board = run_io.TensorBoard(run_dir, purge_step=run.update * config.steps_per_update + 1)
 
         # A last, shorter chunk runs in the same program as the others, in its first slots: one
-        # compile of the update instead of two.
+        # compile of the update instead of two. Chunks that are all alike pass no num_active.
         slots, ragged = max(sizes), len(set(sizes)) > 1
+
+        def num_active(n: int) -> tuple[jax.Array, ...]:
+            return (jnp.int32(n),) if ragged else ()
 
         def compile_all():
             if run.state is None:
                 run.state = program.init(keys)
             first = jnp.int32(run.update)
-            return program.run.lower(run.state, slots, first, *([jnp.int32(slots)] if ragged else [])).compile()
+            return program.run.lower(run.state, slots, first, *num_active(slots)).compile()
 
         print(
             f"compiling the training program (chunks of {'/'.join(map(str, sorted(set(sizes))))} updates; "
@@ -247,8 +250,7 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
         start = time.perf_counter()
         for n in sizes:
             first = run.update + 1
-            args = (run.state, jnp.int32(run.update)) + ((jnp.int32(n),) if ragged else ())
-            busy = _Worker(functools.partial(_compute, compiled, *args))
+            busy = _Worker(functools.partial(_compute, compiled, run.state, jnp.int32(run.update), *num_active(n)))
             (new_state, metrics), interrupted = _wait_or_finish(busy, first, first + n - 1)
             metrics = {k: np.asarray(v)[:, :n] for k, v in metrics.items()}  # [seeds, n]: the slots run
             run.history = _concat(run.history, metrics)
