@@ -84,6 +84,32 @@ def test_compile_probe_names_a_bad_override_before_compiling():
         compile_probe.main(["--tiny", "--methods", "zero,bi:kalman_update=qr"])
 
 
+def test_compile_probe_parts_compile_alone_and_count_their_instructions():
+    """``--parts`` rows: each piece compiled as its own program, sized by its instruction count."""
+    from benchmarks import compile_probe
+
+    hlo = """HloModule m
+fused_computation {
+  p0 = f32[4]{0} parameter(0)
+  ROOT sine.1 = f32[4]{0} sine(p0)
+}
+ENTRY main {
+  %x = f32[4]{0} parameter(0)
+  ROOT %fusion = f32[4]{0} fusion(%x), kind=kLoop, calls=fused_computation
+}"""
+    assert compile_probe.hlo_instructions(hlo) == 4  # fused instructions count too
+    with pytest.raises(
+        ValueError, match="unknown \\['reset'\\]; allowed: all, or a comma-separated subset of env_reset"
+    ):
+        compile_probe.parse_parts("reset,env_step")
+    assert compile_probe.parse_parts("all") == compile_probe.PARTS and compile_probe.parse_parts(None) == ()
+
+    (row,) = compile_probe.measure_parts(throughput.TINY_SIZES, "ppo", "inverted_pendulum", 16, ("agent_init",))
+    assert row["name"] == "ppo/agent_init" and row["num_envs"] == 16
+    assert row["compile_s"] > 0 and row["lower_s"] > 0 and row["hlo_instructions"] > 100
+    assert "| ppo | agent_init |" in compile_probe.parts_table([row])
+
+
 def test_profile_attributes_device_time_to_the_librarys_scopes():
     """A hand-made trace in the shape jax 0.11.2 writes on the GPU: op names from args.name,
     CUDA-graph kernels apart, the 'XLA Modules' summary line not counted twice."""
