@@ -49,6 +49,7 @@ from bippo_jax.rollout import (
     Corruption,
     EnvCarry,
     Transition,
+    act,
     agent_input,
     bootstrap_value,
     evaluate,
@@ -86,9 +87,12 @@ class Batch(NamedTuple):
     step_states: Any = None
     # ``recompute_advantages=minibatch`` only: the rewards the update learns from [N, L]
     # (scaled, maybe normalized) and the input of the step after each sequence [N, ...],
-    # which the minibatch's forward pass runs one step further for its bootstrap V.
+    # which the minibatch's forward pass runs one step further for its bootstrap V. With
+    # ``model_epochs`` > 0 the actor-critic phase runs on stored policy inputs, so it is the
+    # policy input of that step instead (next_policy_input), and next_inp stays None.
     rewards: jax.Array | None = None
     next_inp: Any = None
+    next_policy_input: Any = None
 
 
 LOSS_METRICS = ("policy_objective", "value_loss", "model_nll", "entropy", "approx_kl", "clip_fraction")
@@ -193,9 +197,18 @@ def loss_terms(config: Config, out, t: Transition, advantages, targets, key: jax
 def actor_critic_loss(agent: Agent, config: Config, params, batch: Batch, noise_var: jax.Array, key: jax.Array):
     """J's actor-critic part alone, (terms [1], metrics), on the policy inputs the rollout
     stored (``model_epochs`` > 0: the model is held fixed in this phase, so these are the
-    beliefs re-filtering would give)."""
-    out = act_on_stored(agent, params, batch.transitions.policy_input)
-    terms, metrics = loss_terms(config, out, batch.transitions, batch.advantages, batch.targets, key)
+    beliefs re-filtering would give). With ``recompute_advantages=minibatch`` it acts one
+    step further, on the policy input after each sequence, for GAE from its own V."""
+    policy_input = batch.transitions.policy_input
+    if batch.next_policy_input is not None:
+        extend = lambda x, nxt: jnp.concatenate([x, nxt[:, None]], axis=1)  # noqa: E731
+        policy_input = jax.tree.map(extend, policy_input, batch.next_policy_input)
+    out = act_on_stored(agent, params, policy_input)
+    advantages, targets = batch.advantages, batch.targets
+    if batch.next_policy_input is not None:
+        advantages, targets = sequence_advantages(config, batch, jax.lax.stop_gradient(out.value))
+        out = jax.tree.map(lambda x: x[:, :-1], out)  # the bootstrap step has no loss
+    terms, metrics = loss_terms(config, out, batch.transitions, advantages, targets, key)
     del metrics["model_nll"]  # the model phase's
     return terms[:1], metrics
 
@@ -519,13 +532,23 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         if config.recompute_advantages == "minibatch":
             # The input after each sequence: the next sequence's first, or after the last
             # chunk the pending observation (the same input bootstrap_value acts on).
-            pending = agent_input(env_carry, update_norm, k_bootstrap)
-            following = jax.tree.map(
-                lambda x, p: jnp.concatenate([x[1:, 0], p[None]]).reshape((num_sequences,) + p.shape[1:]),
-                transitions.inp,
-                pending,
-            )
-            batch = batch._replace(rewards=_to_sequences(chunked(rewards)), next_inp=following)
+            def following(stored, pending):  # stored [C, L, B, ...], pending [B, ...] -> [C·B, ...]
+                return jax.tree.map(
+                    lambda x, p: jnp.concatenate([x[1:, 0], p[None]]).reshape((num_sequences,) + p.shape[1:]),
+                    stored,
+                    pending,
+                )
+
+            batch = batch._replace(rewards=_to_sequences(chunked(rewards)))
+            if separate:  # the actor-critic phase acts on stored policy inputs: the pending one
+                # is the imputer's output on the pending observation, as the next rollout
+                # step would store it (the model is the rollout's until the model phase)
+                _, _, pending_out = act(agent, state.params, update_norm, state.setting, env_carry, k_bootstrap)
+                pending_policy = (pending_out.imputation.state, pending_out.imputation.extra)
+                batch = batch._replace(next_policy_input=following(transitions.policy_input, pending_policy))
+            else:
+                pending = agent_input(env_carry, update_norm, k_bootstrap)
+                batch = batch._replace(next_inp=following(transitions.inp, pending))
         assert batch.advantages.shape == (num_sequences, config.seq_len), batch.advantages.shape
         noise_var = noise_variance(update_norm, state.setting.sigma)
 

@@ -7,7 +7,8 @@ stop-gradient), and Adam is elementwise. Two exact consequences are checked:
 - with one gradient step per update (one epoch, one minibatch) the joint step sees the
   rollout's beliefs, so splitting it in two phases must train identically, update after
   update: this checks the stored policy inputs (their alignment after the shuffle), the
-  actor-critic phase's loss and V for recomputed advantages, and the two Adam states;
+  actor-critic phase's loss and V for recomputed advantages (per epoch, and per minibatch
+  from the stored policy input after each sequence), and the two Adam states;
 - the model's trajectory never depends on the actor-critic, so after one update with as
   many model epochs as epochs (the phases shuffle alike) the model must equal the joint
   update's, while the actor-critic, trained on fixed instead of re-filtered beliefs, differs.
@@ -53,8 +54,18 @@ def assert_close(a, b, err_msg=""):
     jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-6, err_msg=err_msg), a, b)
 
 
-def test_one_step_per_update_trains_as_the_joint_update():
-    layout = dict(total_steps=3 * 16 * 32, update_epochs=1, num_minibatches=1, recompute_advantages="epoch")
+@pytest.mark.parametrize(
+    "recompute",
+    [
+        dict(recompute_advantages="epoch"),
+        # GAE inside each minibatch: the split update acts one step past each sequence on the
+        # stored policy input there, the joint one re-filters to it (4-step windows divide seq_len)
+        dict(recompute_advantages="minibatch", advantage_horizon=4),
+    ],
+    ids=["epoch", "minibatch"],
+)
+def test_one_step_per_update_trains_as_the_joint_update(recompute):
+    layout = dict(total_steps=3 * 16 * 32, update_epochs=1, num_minibatches=1, **recompute)
     (joint, joint_metrics), (split, split_metrics) = run(**layout), run(**layout, model_epochs=1)
     for name in LOSSES:
         assert_close(split_metrics[name], joint_metrics[name], err_msg=name)
@@ -83,7 +94,6 @@ def test_model_phase_trains_the_model_as_the_joint_update():
     [
         (dict(share_first_layer=True), "share_first_layer=true"),
         (dict(method="dr"), "method='dr'"),
-        (dict(recompute_advantages="minibatch", advantage_horizon=4), "recompute_advantages='minibatch'"),
         (dict(normalize_before_update=True), "normalize_before_update=true"),
     ],
 )
