@@ -147,10 +147,10 @@ class Config:
         update_epochs passes per update, and the belief is re-filtered k instead of
         update_epochs times (BI-PPO's main cost on a GPU). It needs share_first_layer=false
         (a shared layer would belong to both phases), a method that does not train through
-        its state (not ``dr``/``adr``), and normalize_before_update=false (the stored
-        policy inputs are in the rollout's units). recompute_advantages=minibatch
-        acts one step past each sequence on the policy input stored there (the next
-        sequence's first, or the pending observation's).
+        its state (not ``dr``/``adr``). recompute_advantages=minibatch acts one step
+        past each sequence on the policy input stored there (the next sequence's first,
+        or the pending observation's); normalize_before_update=true re-filters the
+        batch once, forward only, for policy inputs in the update's units.
     Sizes (per seed)
       total_steps: env steps per seed (rounded down to whole updates, at least one).
       num_envs: parallel environments. unroll_length: steps per env per update.
@@ -584,7 +584,6 @@ def validate(config: Config) -> None:
                 "share_first_layer=true (a layer both phases train): set share_first_layer=false",
             ),
             (c.method in ("dr", "adr"), f"method={c.method!r}, whose policy loss trains its LSTM state"),
-            (c.normalize_before_update, "normalize_before_update=true: set it to false"),
         ]
         for conflict, what in conflicts:
             if conflict:

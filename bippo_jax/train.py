@@ -498,6 +498,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             transitions, start_states, env_carry = in_new_units(
                 transitions, start_states, env_carry, state.norm, update_norm
             )
+        noise_var = noise_variance(update_norm, state.setting.sigma)
 
         def chunked(x):  # [T, B] -> [C, L, B]
             return x.reshape((num_chunks, config.seq_len) + x.shape[1:])
@@ -523,6 +524,25 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             adv, tgt = advantages_and_targets(values, jax.lax.stop_gradient(fresh_bootstrap))
             return batch._replace(advantages=_to_sequences(chunked(adv)), targets=_to_sequences(chunked(tgt)))
 
+        def policy_inputs_in_update_units(batch: Batch) -> Batch:
+            """``model_epochs`` > 0 with ``normalize_before_update``: the rollout stored its
+            policy inputs in the old units, so they are re-filtered once, forward only, in the
+            update's, from the mapped starts under the rollout's model: the beliefs the joint
+            update's first step re-filters. With ``recompute_advantages=minibatch`` one step
+            past each sequence too, as the joint bootstrap step re-filters it (from this
+            sequence's end, not from the next one's mapped start), which becomes
+            next_policy_input."""
+            _, out = jax.vmap(agent.replay, in_axes=(None, 0, 0, None))(
+                jax.lax.stop_gradient(state.params), batch.start_state, update_inputs(batch), noise_var
+            )
+            policy_input = (out.imputation.state, out.imputation.extra)
+            steps = jax.tree.map(lambda x: x[:, : config.seq_len], policy_input)
+            batch = batch._replace(transitions=batch.transitions._replace(policy_input=steps))
+            if batch.next_inp is None:
+                return batch
+            after = jax.tree.map(lambda x: x[:, config.seq_len], policy_input)
+            return batch._replace(next_inp=None, next_policy_input=after)
+
         batch = Batch(
             transitions=jax.tree.map(_to_sequences, transitions),
             start_state=jax.tree.map(lambda x: x.reshape((num_sequences,) + x.shape[2:]), start_states),
@@ -540,17 +560,19 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
                 )
 
             batch = batch._replace(rewards=_to_sequences(chunked(rewards)))
-            if separate:  # the actor-critic phase acts on stored policy inputs: the pending one
-                # is the imputer's output on the pending observation, as the next rollout
-                # step would store it (the model is the rollout's until the model phase)
+            if separate and not config.normalize_before_update:
+                # The actor-critic phase acts on stored policy inputs: the pending one is the
+                # imputer's output on the pending observation, as the next rollout step would
+                # store it (the model is the rollout's until the model phase).
                 _, _, pending_out = act(agent, state.params, update_norm, state.setting, env_carry, k_bootstrap)
                 pending_policy = (pending_out.imputation.state, pending_out.imputation.extra)
                 batch = batch._replace(next_policy_input=following(transitions.policy_input, pending_policy))
             else:
                 pending = agent_input(env_carry, update_norm, k_bootstrap)
                 batch = batch._replace(next_inp=following(transitions.inp, pending))
+        if separate and config.normalize_before_update:
+            batch = policy_inputs_in_update_units(batch)
         assert batch.advantages.shape == (num_sequences, config.seq_len), batch.advantages.shape
-        noise_var = noise_variance(update_norm, state.setting.sigma)
 
         def refiltered(params, batch: Batch, noise_var) -> Batch:
             """The state entering every step, from each sequence's stored start, under the

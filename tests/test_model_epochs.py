@@ -8,7 +8,8 @@ stop-gradient), and Adam is elementwise. Two exact consequences are checked:
   rollout's beliefs, so splitting it in two phases must train identically, update after
   update: this checks the stored policy inputs (their alignment after the shuffle), the
   actor-critic phase's loss and V for recomputed advantages (per epoch, and per minibatch
-  from the stored policy input after each sequence), and the two Adam states;
+  from the stored policy input after each sequence), the policy inputs re-filtered into the
+  units of a normalizer updated before the update, and the two Adam states;
 - the model's trajectory never depends on the actor-critic, so after one update with as
   many model epochs as epochs (the phases shuffle alike) the model must equal the joint
   update's, while the actor-critic, trained on fixed instead of re-filtered beliefs, differs.
@@ -58,11 +59,13 @@ def assert_close(a, b, err_msg=""):
     "recompute",
     [
         dict(recompute_advantages="epoch"),
-        # GAE inside each minibatch: the split update acts one step past each sequence on the
-        # stored policy input there, the joint one re-filters to it (4-step windows divide seq_len)
-        dict(recompute_advantages="minibatch", advantage_horizon=4),
+        # Brax's two: GAE inside each minibatch (the split update acts one step past each
+        # sequence on the stored policy input there, the joint one re-filters to it; 4-step
+        # windows divide seq_len), and the normalizer updated first (the split update
+        # re-filters its policy inputs into the new units once, the joint one every step)
+        dict(recompute_advantages="minibatch", advantage_horizon=4, normalize_before_update=True),
     ],
-    ids=["epoch", "minibatch"],
+    ids=["epoch", "minibatch_normalize_first"],
 )
 def test_one_step_per_update_trains_as_the_joint_update(recompute):
     layout = dict(total_steps=3 * 16 * 32, update_epochs=1, num_minibatches=1, **recompute)
@@ -94,7 +97,6 @@ def test_model_phase_trains_the_model_as_the_joint_update():
     [
         (dict(share_first_layer=True), "share_first_layer=true"),
         (dict(method="dr"), "method='dr'"),
-        (dict(normalize_before_update=True), "normalize_before_update=true"),
     ],
 )
 def test_model_epochs_conflicts_are_named(overrides, named):
