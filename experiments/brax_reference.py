@@ -110,6 +110,7 @@ def run_brax(args: argparse.Namespace) -> dict:
         "num_envs": args.num_envs,
         "batch_size": args.brax_batch_size,
         "num_eval_envs": args.num_eval_envs,
+        "seed": args.brax_seed,
     }
 
     start = time.perf_counter()
@@ -135,6 +136,7 @@ def main() -> None:
     parser.add_argument("--brax-batch-size", type=int, default=2048)
     parser.add_argument("--brax-num-minibatches", type=int, default=32)
     parser.add_argument("--brax-num-evals", type=int, default=10)
+    parser.add_argument("--brax-seed", type=int, default=brax_ppo.PUBLISHED_ANT["seed"], help="Brax's PPO's seed")
     parser.add_argument("--eval-every", type=int, default=3, help="our updates between evaluations")
     parser.add_argument("--num-eval-envs", type=int, default=128)
     parser.add_argument("--bi-seq-len", type=int, default=16, help="BI-PPO's re-filtered sequence length")
