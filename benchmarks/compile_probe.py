@@ -105,7 +105,7 @@ def parse_parts(spec: str | None) -> tuple[str, ...]:
 
 
 def parts_table(rows: list[dict]) -> str:
-    """Markdown: one line per method and part, and the whole's compile against its parts'."""
+    """Markdown: one line per method and part."""
     lines = ["| method | part | lower s | compile s | HLO instructions |", "|---|---|---|---|---|"]
     lines += [
         f"| {r['method']} | {r['part']} | {r['lower_s']:.1f} | {r['compile_s']:.1f} | {r['hlo_instructions']:,} |"
@@ -119,7 +119,9 @@ def main(argv=None) -> None:
     parser.add_argument("--methods", default="bi", help="comma-separated, each may carry overrides (bi:key=value)")
     measure.add_trainer_size_arguments(parser)
     parser.add_argument(
-        "--parts", default=None, help=f"compile the train_fn's pieces, not timing it: all, or of {','.join(PARTS)}"
+        "--parts",
+        default=None,
+        help=f"compile the train_fn's pieces alone instead of timing it: all, or some of {','.join(PARTS)}",
     )
     parser.add_argument("--out", default=None, help="write the rows and metadata as JSON here")
     args = parser.parse_args(argv)
