@@ -32,6 +32,7 @@ import time
 from collections.abc import Callable
 
 import jax
+import jax.numpy as jnp
 
 from benchmarks import measure, report
 from bippo_jax.config import Config
@@ -50,13 +51,13 @@ def hlo_instructions(hlo_text: str) -> int:
 def part_programs(config: Config, parts: tuple[str, ...]) -> dict[str, tuple[Callable, tuple]]:
     """{part: (function, abstract arguments)} for the pieces of ``make_train(config)``."""
     trainer = make_trainer(config)
-    key = jax.ShapeDtypeStruct((2,), jax.numpy.uint32)
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
     state = jax.eval_shape(trainer.init, key)
     env_state = state.env.env_state
-    actions = jax.ShapeDtypeStruct((config.num_envs, trainer.env.action_size), jax.numpy.float32)
+    actions = jax.ShapeDtypeStruct((config.num_envs, trainer.env.action_size), jnp.float32)
     programs = {
         # The whole state is the output, so no part of the reset is dead code.
-        "env_reset": (trainer.env.reset, (jax.ShapeDtypeStruct((config.num_envs, 2), jax.numpy.uint32),)),
+        "env_reset": (trainer.env.reset, (jax.ShapeDtypeStruct((config.num_envs, 2), jnp.uint32),)),
         "env_step": (trainer.env.step, (env_state, actions)),
         "agent_init": (trainer.agent.init, (key,)),
         "trainer_init": (trainer.init, (key,)),
@@ -76,14 +77,12 @@ def measure_parts(sizes: measure.Sizes, method: str, env: str, num_envs: int, pa
         lowered_at = time.perf_counter()
         compiled = lowered.compile()
         done = time.perf_counter()
-        rows.append(
-            dict(
-                name=f"{method}/{part}", method=method, part=part, env=env, num_envs=num_envs,
-                lower_s=lowered_at - start, compile_s=done - lowered_at,
-                hlo_instructions=hlo_instructions(compiled.as_text()),
-            )
+        row = dict(
+            name=f"{method}/{part}", method=method, part=part, env=env, num_envs=num_envs,
+            lower_s=lowered_at - start, compile_s=done - lowered_at,
+            hlo_instructions=hlo_instructions(compiled.as_text()),
         )  # fmt: skip
-        row = rows[-1]
+        rows.append(row)
         print(
             f"{row['name']}: lower {row['lower_s']:.1f} s, compile {row['compile_s']:.1f} s, "
             f"{row['hlo_instructions']:,} HLO instructions",
@@ -141,12 +140,16 @@ def main(argv=None) -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     meta = report.metadata({"methods": methods, "env": env, "num_envs": num_envs, "xla_flags": flags, "parts": parts})
     rows = []
+
+    def write():  # after every method, so that a call cut short keeps what it measured
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump({**meta, "rows": rows}, f, indent=2)
+
     if parts:
         for method in methods:
             rows += measure_parts(sizes, method, env, num_envs, parts)
-            if args.out:
-                with open(args.out, "w") as f:
-                    json.dump({**meta, "rows": rows}, f, indent=2)
+            write()
         print(parts_table(rows), flush=True)
         return
     for method in methods:
@@ -158,9 +161,7 @@ def main(argv=None) -> None:
             f"{row['steps_per_s']:,.0f} steps/s",
             flush=True,
         )
-        if args.out:  # after every row, so that a call cut short keeps what it measured
-            with open(args.out, "w") as f:
-                json.dump({**meta, "rows": rows}, f, indent=2)
+        write()
 
 
 if __name__ == "__main__":

@@ -471,7 +471,10 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         )
         env_carry, transitions = split_envs(env_carry), split_envs(transitions, axis=2)
         start_states = split_envs(start_states, axis=1)
-        bootstrap = bootstrap_value(agent, state.params, state.norm, state.setting, env_carry, k_bootstrap)
+        # The agent's step on the pending observation: its V bootstraps GAE (bootstrap_value),
+        # and with model_epochs its policy input follows the last chunk (minibatch GAE).
+        _, _, pending_out = act(agent, state.params, state.norm, state.setting, env_carry, k_bootstrap)
+        bootstrap = pending_out.value
 
         def flat_time(x):  # [C, L, B, ...] -> [T, B, ...]
             return x.reshape((config.unroll_length,) + x.shape[2:])
@@ -563,8 +566,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             if separate and not config.normalize_before_update:
                 # The actor-critic phase acts on stored policy inputs: the pending one is the
                 # imputer's output on the pending observation, as the next rollout step would
-                # store it (the model is the rollout's until the model phase).
-                _, _, pending_out = act(agent, state.params, update_norm, state.setting, env_carry, k_bootstrap)
+                # store it (the model is the rollout's until the model phase; the normalizer too).
                 pending_policy = (pending_out.imputation.state, pending_out.imputation.extra)
                 batch = batch._replace(next_policy_input=following(transitions.policy_input, pending_policy))
             else:
