@@ -8,6 +8,12 @@ BIN := $(VENV)/bin
 export JAX_COMPILATION_CACHE_DIR ?= $(HOME)/.cache/bippo_jax/jax
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS ?= 1
 ARGS ?=
+# XLA's older CPU loop emitters instead of its new fusion emitters: CPU code generation only.
+# `make train` compiled in 58.7 s instead of 65.3 s and ran at 6.2k instead of 5.3k steps/s;
+# a tiny MJX BI-PPO train_fn at the tests' settings compiled in 23 s instead of 46 s
+# (benchmarks/results/cpu-compile-flags-2026-12-17.md). A user's own XLA_FLAGS come after
+# and win. XLA aborts on a flag it does not know: the jaxlib that constraints.txt pins has it.
+export XLA_FLAGS := --xla_cpu_use_fusion_emitters=false $(XLA_FLAGS)
 # The suite is bound by single-threaded XLA compiles: two worker processes keep both of a
 # 2-core machine's cores busy (924 s -> 685 s cold). Each test file stays in one worker, so
 # its module fixtures (one compiled program each) are built once. Each worker peaks near

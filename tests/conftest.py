@@ -1,19 +1,32 @@
 """Test-wide settings, applied before any test imports JAX.
 
 On the CPU the suite is bound by XLA compile time (every tiny training compiles a whole
-program around an MJX step), not by run time. LLVM's optimization level 0 halves the
-compile time of those programs (e.g. 34 s -> 18 s for a tiny inverted-pendulum trainer on
-the 2-core machine) and slows their few seconds of running a little. It changes generated
-code, not the math: no threshold depends on it. A user's own XLA_FLAGS are kept and win.
+program around an MJX step), not by run time. Two XLA flags cut it, and change generated
+code, not the math (no threshold depends on them):
+
+- LLVM's optimization level 0 halves the compile time of those programs (e.g. 34 s -> 18 s
+  for a tiny inverted-pendulum trainer on the 2-core machine) and slows their few seconds
+  of running a little.
+- XLA's older CPU loop emitters instead of its new fusion emitters: on top of level 0, a
+  tiny BI-PPO train_fn on MJX compiled in 23.3 s instead of 45.9 s, and its env step alone
+  in 5.6 s instead of 12.0 s (jaxlib 0.10.2, 2-core VM; `benchmarks/results/
+  cpu-compile-flags-2026-12-17.md`). The flag exists in the jaxlib that constraints.txt pins;
+  XLA aborts on a flag it does not know, so a jaxlib upgrade must keep it or drop it here.
+
+A user's own XLA_FLAGS are kept and win.
 """
 
 from __future__ import annotations
 
 import os
 
-_FAST_COMPILE = "--xla_backend_optimization_level=0"
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{_FAST_COMPILE} {os.environ.get('XLA_FLAGS', '')}".strip()
+_FAST_COMPILE = {
+    "xla_backend_optimization_level": "0",
+    "xla_cpu_use_fusion_emitters": "false",
+}
+_user_flags = os.environ.get("XLA_FLAGS", "")
+_added = [f"--{name}={value}" for name, value in _FAST_COMPILE.items() if name not in _user_flags]
+os.environ["XLA_FLAGS"] = " ".join([*_added, _user_flags]).strip()
 
 # Under ``make test``'s worker processes (pytest-xdist, whole files per worker) a long file
 # collected last would run alone at the end. These files each compile several programs
