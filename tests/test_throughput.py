@@ -84,6 +84,29 @@ def test_compile_probe_names_a_bad_override_before_compiling():
         compile_probe.main(["--tiny", "--methods", "zero,bi:kalman_update=qr"])
 
 
+def test_compile_flags_checks_its_sets_and_tables_each_against_the_base(capsys, tmp_path):
+    from benchmarks import compile_flags
+
+    assert compile_flags.parse_set("no_unroll=--a=1 --b") == ("no_unroll", "--a=1 --b")
+    for bad in ("noflags", "base=--a", "two words=--a"):
+        with pytest.raises(ValueError, match="NAME=FLAGS"):
+            compile_flags.parse_set(bad)
+    for argv, message in ((["--set", "a=--x", "--set", "a=--y"], "must differ"), (["--lanes", "0"], "--lanes")):
+        with pytest.raises(SystemExit):
+            compile_flags.main([*argv, "--out", str(tmp_path)])
+        assert message in capsys.readouterr().err
+    row = lambda name, compile_s: dict(name=name, compile_s=compile_s, steps_per_s=1000.0)  # noqa: E731
+    results = [
+        dict(name="base", flags="--x", rc=0, rows=[row("bi", 80.0), row("ppo", 40.0)], log_tail=None),
+        dict(name="fast", flags="--x --y", rc=0, rows=[row("bi", 60.0), row("ppo", 40.0)], log_tail=None),
+        dict(name="bad", flags="--x --z", rc=-6, rows=[], log_tail="Unknown flag"),
+    ]
+    lines = compile_flags.table(results).splitlines()
+    assert "| fast | `--x --y` | bi | 60.0 | 0.75 | 1,000 |" in lines
+    assert "| fast | `--x --y` | ppo | 40.0 | 1.00 | 1,000 |" in lines
+    assert "| bad | `--x --z` | — | failed (rc -6) | | |" in lines
+
+
 def test_compile_probe_parts_compile_alone_and_count_their_instructions():
     """``--parts`` rows: each piece compiled as its own program, sized by its instruction count."""
     from benchmarks import compile_probe

@@ -1,0 +1,117 @@
+"""Compile time and steps/s of our trainer under several XLA flag sets, one process per set.
+
+    python -m benchmarks.compile_flags --methods bi:model_epochs=1 --out DIR \\
+        --base=--xla_gpu_autotune_level=0 \\
+        --set no_unroll=--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_NO_UNROLL \\
+        --set cheap_llvm=--xla_llvm_disable_expensive_passes=true
+
+XLA reads ``XLA_FLAGS`` once per process, when it starts its backend, so each flag set runs
+``benchmarks.compile_probe`` in a process of its own. Each process gets the base flags plus
+that set's flags, and a fresh compilation cache, so its compile_s is a compilation. The set
+``base`` (the base flags alone) always runs first, as the reference. ``--lanes N`` runs N
+processes at a time. Their compiles share the host's cores, and their timed updates share
+the device, so use lanes > 1 only where the host has cores to spare, and read the steps/s
+of concurrent lanes as approximate. Each set's JSON goes to ``DIR/<name>.json``, and the
+table (compile s and steps/s per set and method, and compile as a ratio to ``base``) is
+printed last and written to ``DIR/table.md``.
+
+An unknown flag makes XLA abort its process; that set's row then reports the process's exit
+status and the tail of its log instead of numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import json
+import os
+import re
+import subprocess
+import sys
+
+_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+def parse_set(spec: str) -> tuple[str, str]:
+    """``name=flags`` -> (name, flags); the name becomes a file name, so it is checked."""
+    name, sep, flags = spec.partition("=")
+    if not sep or not _NAME.match(name) or name == "base":
+        raise ValueError(f"--set {spec!r}: expected NAME=FLAGS with NAME of letters, digits, '_' or '-' (not 'base')")
+    return name, flags.strip()
+
+
+def run_set(name: str, flags: str, probe_args: list[str], out_dir: str, timeout_s: float) -> dict:
+    """One compile_probe process under ``flags``; its rows, or its exit status and log tail."""
+    path = os.path.join(out_dir, f"{name}.json")
+    log = os.path.join(out_dir, f"{name}.log")
+    env = {**os.environ, "XLA_FLAGS": flags}
+    command = [sys.executable, "-u", "-m", "benchmarks.compile_probe", *probe_args, "--out", path]
+    with open(log, "w") as f:
+        try:
+            rc = subprocess.run(command, env=env, stdout=f, stderr=subprocess.STDOUT, timeout=timeout_s).returncode
+        except subprocess.TimeoutExpired:
+            rc = "timeout"
+    rows = []
+    if os.path.exists(path):
+        with open(path) as f:
+            rows = json.load(f)["rows"]
+    with open(log) as f:
+        tail = f.read()[-600:]
+    return dict(name=name, flags=flags, rc=rc, rows=rows, log_tail=None if rows else tail)
+
+
+def table(results: list[dict]) -> str:
+    """Markdown: one line per flag set and method; compile as a ratio to the base set's."""
+    base = {r["name"]: r["compile_s"] for r in next((x["rows"] for x in results if x["name"] == "base"), [])}
+    lines = ["| set | XLA_FLAGS | method | compile s | × base | steps/s |", "|---|---|---|---|---|---|"]
+    for result in results:
+        if not result["rows"]:
+            lines.append(f"| {result['name']} | `{result['flags']}` | — | failed (rc {result['rc']}) | | |")
+        for row in result["rows"]:
+            ratio = row["compile_s"] / base[row["name"]] if row["name"] in base else float("nan")
+            lines.append(
+                f"| {result['name']} | `{result['flags']}` | {row['name']} | {row['compile_s']:.1f} | "
+                f"{ratio:.2f} | {row['steps_per_s']:,.0f} |"
+            )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--methods", default="bi", help="passed to compile_probe")
+    parser.add_argument("--base", default="", help="XLA flags of every set (the reference set 'base' has only these)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=FLAGS", help="a flag set, repeatable")
+    parser.add_argument("--lanes", type=int, default=1, help="processes at a time (see the module docstring)")
+    parser.add_argument("--timeout", type=float, default=600.0, help="seconds per process")
+    parser.add_argument("--tiny", action="store_true", help="compile_probe's CPU sizes")
+    parser.add_argument("--out", required=True, help="a folder for the JSON, logs and table")
+    args = parser.parse_args(argv)
+    try:
+        sets = [("base", "")] + [parse_set(s) for s in args.set]
+    except ValueError as error:
+        parser.error(str(error))
+    names = [n for n, _ in sets]
+    if len(set(names)) != len(names):
+        parser.error(f"--set names must differ; got {names}")
+    if args.lanes < 1:
+        parser.error(f"--lanes {args.lanes}: must be at least 1")
+    os.makedirs(args.out, exist_ok=True)
+    probe_args = ["--methods", args.methods] + (["--tiny"] if args.tiny else [])
+    with concurrent.futures.ThreadPoolExecutor(args.lanes) as pool:
+        futures = [
+            pool.submit(run_set, name, f"{args.base} {flags}".strip(), probe_args, args.out, args.timeout)
+            for name, flags in sets
+        ]
+        results = [f.result() for f in futures]
+    text = table(results)
+    with open(os.path.join(args.out, "table.md"), "w") as f:
+        f.write(text + "\n")
+    for result in results:
+        if result["log_tail"]:
+            print(f"== {result['name']} (rc {result['rc']}):\n{result['log_tail']}")
+    print(text, flush=True)
+    return 0 if all(r["rows"] for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
