@@ -263,7 +263,8 @@ def test_sweep_probe_predicts_a_program_from_its_timed_parts():
     from experiments import sweep_probe
     from experiments.sweep import CLEAN, program_overrides, settings_for
 
-    overrides = program_overrides("tiny", "inverted_pendulum", "bi", None, {})
+    # The probe's arithmetic, not the physics: the cheapest env step to compile (4 programs here).
+    overrides = program_overrides("tiny", "inverted_pendulum", "bi", None, {"backend": "spring"})
     settings = settings_for("bi", [0.0, 0.3], [1.0], clean=True)
     assert settings == [(0.0, 1.0), (0.3, 1.0), CLEAN]
     r = sweep_probe.probe(overrides, settings, num_seeds=1, updates=1, episodes=2)
