@@ -29,6 +29,8 @@ import re
 import subprocess
 import sys
 
+from benchmarks import measure
+
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 
@@ -44,6 +46,8 @@ def run_set(name: str, flags: str, probe_args: list[str], out_dir: str, timeout_
     """One compile_probe process under ``flags``; its rows, or its exit status and log tail."""
     path = os.path.join(out_dir, f"{name}.json")
     log = os.path.join(out_dir, f"{name}.log")
+    if os.path.exists(path):  # a JSON left by an earlier run must not stand in for this one's
+        os.remove(path)
     env = {**os.environ, "XLA_FLAGS": flags}
     command = [sys.executable, "-u", "-m", "benchmarks.compile_probe", *probe_args, "--out", path]
     with open(log, "w") as f:
@@ -83,7 +87,7 @@ def main(argv=None) -> int:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=FLAGS", help="a flag set, repeatable")
     parser.add_argument("--lanes", type=int, default=1, help="processes at a time (see the module docstring)")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds per process")
-    parser.add_argument("--tiny", action="store_true", help="compile_probe's CPU sizes")
+    measure.add_trainer_size_arguments(parser)  # passed on to compile_probe
     parser.add_argument("--out", required=True, help="a folder for the JSON, logs and table")
     args = parser.parse_args(argv)
     try:
@@ -97,6 +101,8 @@ def main(argv=None) -> int:
         parser.error(f"--lanes {args.lanes}: must be at least 1")
     os.makedirs(args.out, exist_ok=True)
     probe_args = ["--methods", args.methods] + (["--tiny"] if args.tiny else [])
+    probe_args += ["--env", args.env] if args.env else []
+    probe_args += ["--num-envs", str(args.num_envs)] if args.num_envs else []
     with concurrent.futures.ThreadPoolExecutor(args.lanes) as pool:
         futures = [
             pool.submit(run_set, name, f"{args.base} {flags}".strip(), probe_args, args.out, args.timeout)
