@@ -11,7 +11,9 @@ that set's flags, and a fresh compilation cache, so its compile_s is a compilati
 ``base`` (the base flags alone) always runs first, as the reference. ``--lanes N`` runs N
 processes at a time. Their compiles share the host's cores, and their timed updates share
 the device, so use lanes > 1 only where the host has cores to spare, and read the steps/s
-of concurrent lanes as approximate. Each set's JSON goes to ``DIR/<name>.json``, and the
+of concurrent lanes as approximate. JAX preallocates 75% of a GPU's memory per process, so
+with lanes > 1 each process is given ``XLA_PYTHON_CLIENT_MEM_FRACTION`` = 0.9 / lanes
+(``lane_environment``) unless the caller set it. Each set's JSON goes to ``DIR/<name>.json``, and the
 table (compile s and steps/s per set and method, and compile as a ratio to ``base``) is
 printed last and written to ``DIR/table.md``.
 
@@ -42,13 +44,23 @@ def parse_set(spec: str) -> tuple[str, str]:
     return name, flags.strip()
 
 
-def run_set(name: str, flags: str, probe_args: list[str], out_dir: str, timeout_s: float) -> dict:
-    """One compile_probe process under ``flags``; its rows, or its exit status and log tail."""
+def lane_environment(flags: str, lanes: int, environ: dict[str, str]) -> dict[str, str]:
+    """The environment of one set's process: ``flags`` as XLA_FLAGS and a share of the GPU.
+
+    Without a share, the second of two concurrent processes could not preallocate its 75%.
+    """
+    env = {**environ, "XLA_FLAGS": flags}
+    if lanes > 1 and "XLA_PYTHON_CLIENT_MEM_FRACTION" not in environ:
+        env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / lanes:.2f}"
+    return env
+
+
+def run_set(name: str, env: dict[str, str], probe_args: list[str], out_dir: str, timeout_s: float) -> dict:
+    """One compile_probe process in ``env``; its rows, or its exit status and log tail."""
     path = os.path.join(out_dir, f"{name}.json")
     log = os.path.join(out_dir, f"{name}.log")
     if os.path.exists(path):  # a JSON left by an earlier run must not stand in for this one's
         os.remove(path)
-    env = {**os.environ, "XLA_FLAGS": flags}
     command = [sys.executable, "-u", "-m", "benchmarks.compile_probe", *probe_args, "--out", path]
     with open(log, "w") as f:
         try:
@@ -61,7 +73,7 @@ def run_set(name: str, flags: str, probe_args: list[str], out_dir: str, timeout_
             rows = json.load(f)["rows"]
     with open(log) as f:
         tail = f.read()[-600:]
-    return dict(name=name, flags=flags, rc=rc, rows=rows, log_tail=None if rows else tail)
+    return dict(name=name, flags=env["XLA_FLAGS"], rc=rc, rows=rows, log_tail=None if rows else tail)
 
 
 def table(results: list[dict]) -> str:
@@ -105,7 +117,14 @@ def main(argv=None) -> int:
     probe_args += ["--num-envs", str(args.num_envs)] if args.num_envs else []
     with concurrent.futures.ThreadPoolExecutor(args.lanes) as pool:
         futures = [
-            pool.submit(run_set, name, f"{args.base} {flags}".strip(), probe_args, args.out, args.timeout)
+            pool.submit(
+                run_set,
+                name,
+                lane_environment(f"{args.base} {flags}".strip(), args.lanes, dict(os.environ)),
+                probe_args,
+                args.out,
+                args.timeout,
+            )
             for name, flags in sets
         ]
         results = [f.result() for f in futures]

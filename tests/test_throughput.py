@@ -105,6 +105,11 @@ def test_compile_flags_checks_its_sets_and_tables_each_against_the_base(capsys, 
     assert "| fast | `--x --y` | bi | 60.0 | 0.75 | 1,000 |" in lines
     assert "| fast | `--x --y` | ppo | 40.0 | 1.00 | 1,000 |" in lines
     assert "| bad | `--x --z` | — | failed (rc -6) | | |" in lines
+    # Concurrent processes each get a share of the GPU, unless the caller chose one.
+    assert compile_flags.lane_environment("--x", 1, {"A": "1"}) == {"A": "1", "XLA_FLAGS": "--x"}
+    assert compile_flags.lane_environment("--x", 3, {})["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.30"
+    mine = {"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.2"}
+    assert compile_flags.lane_environment("--x", 3, mine)["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.2"
 
 
 def test_compile_probe_parts_compile_alone_and_count_their_instructions():
