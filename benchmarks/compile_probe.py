@@ -141,15 +141,16 @@ def main(argv=None) -> None:
     meta = report.metadata({"methods": methods, "env": env, "num_envs": num_envs, "xla_flags": flags, "parts": parts})
     rows = []
 
-    def write():  # after every method, so that a call cut short keeps what it measured
+    def write():  # after every row, so that a call cut short keeps what it measured
         if args.out:
             with open(args.out, "w") as f:
                 json.dump({**meta, "rows": rows}, f, indent=2)
 
     if parts:
         for method in methods:
-            rows += measure_parts(sizes, method, env, num_envs, parts)
-            write()
+            for part in parts:  # one at a time, so that a call cut short keeps each part it measured
+                rows += measure_parts(sizes, method, env, num_envs, (part,))
+                write()
         print(parts_table(rows), flush=True)
         return
     for method in methods:
