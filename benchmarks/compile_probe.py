@@ -29,7 +29,7 @@ import json
 import os
 import re
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import jax
 import jax.numpy as jnp
@@ -67,10 +67,10 @@ def part_programs(config: Config, parts: tuple[str, ...]) -> dict[str, tuple[Cal
     return {part: programs[part] for part in parts}
 
 
-def measure_parts(sizes: measure.Sizes, method: str, env: str, num_envs: int, parts: tuple[str, ...]) -> list[dict]:
-    """One row per part: lower_s (trace + lower), compile_s (XLA alone), hlo_instructions."""
+def measure_parts(sizes: measure.Sizes, method: str, env: str, num_envs: int, parts: tuple[str, ...]) -> Iterator[dict]:
+    """One row per part, yielded as soon as it is measured: lower_s (trace + lower),
+    compile_s (XLA alone), hlo_instructions."""
     config = measure.trainer_config(sizes, method, env, num_envs)
-    rows = []
     for part, (fn, args) in part_programs(config, parts).items():
         start = time.perf_counter()
         lowered = jax.jit(fn).lower(*args)
@@ -82,13 +82,12 @@ def measure_parts(sizes: measure.Sizes, method: str, env: str, num_envs: int, pa
             lower_s=lowered_at - start, compile_s=done - lowered_at,
             hlo_instructions=hlo_instructions(compiled.as_text()),
         )  # fmt: skip
-        rows.append(row)
         print(
             f"{row['name']}: lower {row['lower_s']:.1f} s, compile {row['compile_s']:.1f} s, "
             f"{row['hlo_instructions']:,} HLO instructions",
             flush=True,
         )
-    return rows
+        yield row
 
 
 def parse_parts(spec: str | None) -> tuple[str, ...]:
@@ -148,8 +147,8 @@ def main(argv=None) -> None:
 
     if parts:
         for method in methods:
-            for part in parts:  # one at a time, so that a call cut short keeps each part it measured
-                rows += measure_parts(sizes, method, env, num_envs, (part,))
+            for row in measure_parts(sizes, method, env, num_envs, parts):
+                rows.append(row)
                 write()
         print(parts_table(rows), flush=True)
         return
