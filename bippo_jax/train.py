@@ -329,6 +329,29 @@ class Trainer(NamedTuple):
     env: Any
 
 
+def raw_key(key: jax.Array) -> jax.Array:
+    """One run's PRNG key as its uint32[2] threefry data, whichever way the caller made it.
+
+    JAX has two spellings of a key: ``jax.random.PRNGKey(seed)`` (uint32[2]) and the typed
+    ``jax.random.key(seed)`` (a scalar of a key dtype), which its documentation now
+    recommends. The trainer keeps the raw form (its state is checkpointed as plain arrays),
+    so typed threefry keys are unwrapped here; anything else fails now, naming what it got,
+    instead of as a shape error deep inside the environment's vmap. Under ``jax.vmap`` over
+    seeds this sees one key.
+    """
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        impl = str(jax.random.key_impl(key))
+        if impl != "threefry2x32":
+            raise TypeError(f"key: a {impl} key; the trainer takes threefry2x32 keys (jax.random.key(seed))")
+        key = jax.random.key_data(key)
+    if key.shape != (2,) or key.dtype != jnp.uint32:
+        raise TypeError(
+            f"key: expected one PRNG key, jax.random.key(seed) or jax.random.PRNGKey(seed) (uint32[2]); "
+            f"got {key.dtype}{list(key.shape)} (vmap over a leading axis for several seeds)"
+        )
+    return key
+
+
 def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] | None = None) -> Trainer:
     """Builds the jitted pieces ``init(key, eta=None, sigma=None) -> TrainState`` and
     ``run(state, n, first_update=None, num_active=None) -> (state after n more updates,
@@ -666,7 +689,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         return new_state, metrics
 
     def init_state(key, eta=None, sigma=None) -> TrainState:
-        k_params, k_mar, k_env, k_run = jax.random.split(key, 4)
+        k_params, k_mar, k_env, k_run = jax.random.split(raw_key(jnp.asarray(key)), 4)
         setting = Corruption(
             eta=jnp.asarray(config.eta if eta is None else eta, jnp.float32),
             sigma=jnp.asarray(config.sigma if sigma is None else sigma, jnp.float32),

@@ -123,3 +123,25 @@ def test_vmapped_training_evaluates_and_skips_updates_only_when_due(config):
     # With a batched update number the evaluation's cond became a select, and without
     # num_active there is no slot cond: two conds fewer.
     assert _count_conds(scheduled) == _count_conds(batched) + 2
+
+
+def test_typed_keys_train_as_their_raw_data_and_bad_keys_fail_naming_the_key(config):
+    """``jax.random.key(seed)`` (the typed key JAX recommends) works as ``PRNGKey(seed)`` does,
+    vmapped over seeds too; an int, a batch where one key is due, or another PRNG
+    implementation fail at once, naming the key, not as a shape error inside the env's vmap."""
+    from bippo_jax.train import make_trainer, raw_key
+
+    np.testing.assert_array_equal(raw_key(jax.random.key(7)), jax.random.PRNGKey(7))
+    trainer = make_trainer(config)
+    typed = jax.eval_shape(jax.vmap(trainer.init), jax.random.split(jax.random.key(0), 2))
+    plain = jax.eval_shape(jax.vmap(trainer.init), jax.random.split(jax.random.PRNGKey(0), 2))
+    assert jax.tree.structure(typed) == jax.tree.structure(plain)
+    assert [(x.shape, x.dtype) for x in jax.tree.leaves(typed)] == [(x.shape, x.dtype) for x in jax.tree.leaves(plain)]
+    for bad, says in [
+        (jnp.int32(0), "int32[]"),
+        (jax.random.split(jax.random.PRNGKey(0), 2), "uint32[2, 2]"),
+        (jax.random.key(0, impl="rbg"), "rbg"),
+    ]:
+        with pytest.raises(TypeError, match="key: ") as error:
+            jax.eval_shape(trainer.init, bad)
+        assert says in str(error.value)
