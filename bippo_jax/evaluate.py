@@ -61,7 +61,7 @@ def execute(
 ) -> EpisodeMetrics:
     """``num_episodes`` deterministic episodes (one per fresh env, in parallel) under ``setting``,
     with the belief's calibration when the agent has one. Returns EpisodeMetrics [num_episodes]."""
-    key = raw_key(jnp.asarray(key))
+    key = raw_key(key)
     return run_episodes(
         env, agent, params, norm, setting, key, num_episodes, episode_length, deterministic=True, belief_stats=True
     )
@@ -218,7 +218,7 @@ def make_protocol(
         return ProtocolResult(carry.state, metrics, scores, updates, carry.best, episodes)
 
     def protocol_fn(key: jax.Array, eta=None, sigma=None) -> ProtocolResult:
-        key = raw_key(jnp.asarray(key))
+        key = raw_key(key)
         carry, records = jax.lax.scan(lambda c, i: chunk(c, key, i), init(key, eta, sigma), jnp.arange(num_chunks))
         return finish(carry, key, records)
 
@@ -243,7 +243,7 @@ class EpisodeTrace(NamedTuple):
 
 def _record_episode(env, agent: Agent, params, norm, setting: Corruption, key, episode_length: int) -> EpisodeTrace:
     """Runs one deterministic episode in one environment and keeps every step."""
-    k_reset, k_steps = jax.random.split(raw_key(jnp.asarray(key)))
+    k_reset, k_steps = jax.random.split(raw_key(key))
     carry = reset(env, agent, params, k_reset, 1, setting)
     has_belief = isinstance(carry.agent_state, Belief)
 
@@ -275,7 +275,7 @@ def _median_seconds(fn: Callable[[], Any], repeats: int) -> float:
 
 
 def _episode_reward(env, agent, params, norm, setting, key, episode_length):
-    return run_episodes(env, agent, params, norm, setting, raw_key(jnp.asarray(key)), 1, episode_length, True).reward
+    return run_episodes(env, agent, params, norm, setting, raw_key(key), 1, episode_length, True).reward
 
 
 def _agent_alone(agent, params, inputs, noise_var):

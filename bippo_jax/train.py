@@ -329,7 +329,7 @@ class Trainer(NamedTuple):
     env: Any
 
 
-def raw_key(key: jax.Array) -> jax.Array:
+def raw_key(key: jax.typing.ArrayLike) -> jax.Array:
     """One run's PRNG key as its uint32[2] threefry data, whichever way the caller made it.
 
     JAX has two spellings of a key: ``jax.random.PRNGKey(seed)`` (uint32[2]) and the typed
@@ -339,6 +339,7 @@ def raw_key(key: jax.Array) -> jax.Array:
     instead of as a shape error deep inside the environment's vmap. Under ``jax.vmap`` over
     seeds this sees one key.
     """
+    key = jnp.asarray(key)
     if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
         impl = str(jax.random.key_impl(key))
         if impl != "threefry2x32":
@@ -689,7 +690,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         return new_state, metrics
 
     def init_state(key, eta=None, sigma=None) -> TrainState:
-        k_params, k_mar, k_env, k_run = jax.random.split(raw_key(jnp.asarray(key)), 4)
+        k_params, k_mar, k_env, k_run = jax.random.split(raw_key(key), 4)
         setting = Corruption(
             eta=jnp.asarray(config.eta if eta is None else eta, jnp.float32),
             sigma=jnp.asarray(config.sigma if sigma is None else sigma, jnp.float32),
