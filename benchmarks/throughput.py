@@ -68,16 +68,23 @@ from bippo_jax.config import METHOD_NAMES
 
 SUITES = ("headline", "envs", "dims", "seeds")
 DEFAULT_METHODS = "ppo,fa,ei,dr,bi"
+DEFAULT_SWEEP_METHODS = "ppo,bi"
 
 
 class Bench:
     """Measures rows once per process (later suites reuse them) within an optional time budget."""
 
     def __init__(
-        self, sizes: Sizes, methods: list[str], brax: bool, time_budget: float | None, headline_ceiling: bool = True
+        self,
+        sizes: Sizes,
+        methods: list[str],
+        brax: bool,
+        time_budget: float | None,
+        headline_ceiling: bool = True,
+        sweep_methods: tuple[str, ...] = tuple(DEFAULT_SWEEP_METHODS.split(",")),
     ):
         self.sizes, self.methods, self.brax, self.time_budget = sizes, methods, brax, time_budget
-        self.headline_ceiling = headline_ceiling
+        self.headline_ceiling, self.sweep_methods = headline_ceiling, sweep_methods
         self.memo: dict[tuple, list[dict]] = {}
         self.start = time.perf_counter()
         self.rows: list[dict] = []  # the running suite's rows, in order
@@ -154,13 +161,13 @@ class Bench:
         self.brax_ppo(env, n)
         for method in self.methods:
             self.trainer(method, env, n)
-            if method == "bi":
+            if parse_method(method)[0] == "bi":  # measured once, for every BI row's filter share
                 self.bi_filter(env, n)
 
     def envs(self) -> None:
         for n in self.sizes.num_envs_list:
             self.ceiling(self.sizes.env, n)
-            for method in ("ppo", "bi"):
+            for method in self.sweep_methods:
                 self.trainer(method, self.sizes.env, n)
 
     def dims(self) -> None:
@@ -169,14 +176,17 @@ class Bench:
             self.bi_filter(self.sizes.env, n, dim)
         for task in self.sizes.tasks:
             self.ceiling(task, n)
-            for method in ("ppo", "bi"):
+            for method in self.sweep_methods:
                 self.trainer(method, task, n)
 
     def seeds(self) -> None:
+        # BI's aggregate throughput: the sweep methods other than the oracle (which has no filter)
+        methods = [m for m in self.sweep_methods if parse_method(m)[0] != "ppo"] or ["bi"]
         n = self.sizes.seeds_num_envs
         for s in self.sizes.seeds:
             self.ceiling(self.sizes.env, n * s)
-            self.trainer("bi", self.sizes.env, n, s)
+            for method in methods:
+                self.trainer(method, self.sizes.env, n, s)
 
     def with_ratios(self, rows: list[dict]) -> list[dict]:
         """Copies of ``rows`` with ratios and BI's filter shares, from rows of this process."""
@@ -222,6 +232,12 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, Sizes]:
         default=DEFAULT_METHODS,
         help="our methods in the headline suite; a method may carry config overrides, "
         "e.g. bi:refilter=epoch (the row is named by the whole spec)",
+    )
+    parser.add_argument(
+        "--sweep-methods",
+        default=DEFAULT_SWEEP_METHODS,
+        help="our methods in the envs and dims suites (specs as in --methods); the seeds suite "
+        "vmaps those other than ppo",
     )
     parser.add_argument("--no-brax", action="store_true", help="skip Brax's PPO (the headline's reference row)")
     parser.add_argument(
@@ -274,20 +290,33 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, Sizes]:
     return args, sizes
 
 
+def known_methods(specs: str) -> list[str]:
+    """The comma-separated method specs whose method is one of ours; the others are skipped, by name."""
+    methods = []
+    for method in specs.split(","):
+        if parse_method(method)[0] in METHOD_NAMES:
+            methods.append(method)
+        else:
+            print(f"skipping method {method!r}: not in bippo_jax.config.METHOD_NAMES {METHOD_NAMES}")
+    return methods
+
+
 def main(argv: list[str] | None = None) -> int:
     args, sizes = parse_args(argv)
     if not args.compile_cache:
         # compile_s must measure compilation, not a hit from an earlier run: a cache of this
         # process only (it still serves Brax's second, identical compile: brax_ppo.py).
         use_fresh_compilation_cache("throughput-jax-cache-")
-    methods = []
-    for method in args.methods.split(","):
-        if parse_method(method)[0] in METHOD_NAMES:
-            methods.append(method)
-        else:
-            print(f"skipping method {method!r}: not in bippo_jax.config.METHOD_NAMES {METHOD_NAMES}")
-    bench = Bench(sizes, methods, not args.no_brax, args.time_budget, not args.no_ceiling)
-    config = {**dataclasses.asdict(sizes), "methods": methods, "brax": bench.brax, "eta": ETA, "sigma": SIGMA}
+    methods, sweep_methods = known_methods(args.methods), known_methods(args.sweep_methods)
+    bench = Bench(sizes, methods, not args.no_brax, args.time_budget, not args.no_ceiling, tuple(sweep_methods))
+    config = {
+        **dataclasses.asdict(sizes),
+        "methods": methods,
+        "sweep_methods": sweep_methods,
+        "brax": bench.brax,
+        "eta": ETA,
+        "sigma": SIGMA,
+    }
     meta = report.metadata(config)
     os.makedirs(args.out, exist_ok=True)
     tables = []

@@ -175,3 +175,34 @@ def test_profile_attributes_device_time_to_the_librarys_scopes():
         "minibatch_loss/refilter_scan/kalman_update": 0.3,
         "rollout/env_step": 0.2,
     }
+
+
+def test_suites_measure_the_sweep_methods_and_any_bi_row_brings_the_filter_rows():
+    """Which rows each suite asks for (recorded, nothing measured): the envs and dims suites
+    run every sweep method, the seeds suite all but the oracle, and a headline with only a
+    ``bi:...`` spec asks for BI's filter rows too, for its filter share (the memo measures them once)."""
+    sizes = throughput.TINY_SIZES
+    bench = throughput.Bench(
+        sizes, ["bi:model_epochs=1", "bi"], brax=False, time_budget=None, sweep_methods=("ppo", "bi:model_epochs=1")
+    )
+    asked = []
+    bench.trainer = lambda method, env, n, seeds=1: asked.append(("trainer", method, env, n, seeds))
+    bench.bi_filter = lambda env, n, dim=None: asked.append(("filter", env, n, dim))
+    bench.ceiling = bench.ceilings = lambda env, n: asked.append(("ceiling", env, n))
+    bench.brax_ppo = lambda env, n: None
+    bench.headline()
+    assert [a for a in asked if a[0] == "filter"] == [("filter", sizes.env, sizes.num_envs, None)] * 2
+    asked.clear()
+    bench.envs()
+    assert [a[1] for a in asked if a[0] == "trainer"] == ["ppo", "bi:model_epochs=1"] * len(sizes.num_envs_list)
+    asked.clear()
+    bench.dims()
+    assert {a[1] for a in asked if a[0] == "trainer"} == {"ppo", "bi:model_epochs=1"}
+    assert {a[2] for a in asked if a[0] == "trainer"} == set(sizes.tasks)
+    asked.clear()
+    bench.seeds()
+    trainers = [a for a in asked if a[0] == "trainer"]
+    assert [(a[1], a[4]) for a in trainers] == [("bi:model_epochs=1", s) for s in sizes.seeds]
+    with pytest.raises(SystemExit):
+        throughput.parse_args(["--suite", "envs,nope"])
+    assert throughput.known_methods("ppo,no_such,bi:model_epochs=1") == ["ppo", "bi:model_epochs=1"]
