@@ -32,6 +32,18 @@ if [ "${PART:-A}" = A ]; then
   run ours_s0 --steps 40000000 --only ppo $BRAX &
   # shellcheck disable=SC2086
   run ours_s1 --steps 40000000 --only ppo $BRAX --set seed=1 &
+elif [ "${PART:-A}" = C ]; then
+  # Session 24: only PART=A's new runs, for a short call. brax_ppo_s1 is v8's run again and
+  # ours_s0 is v10's brax_normbefore_s0 again (same config, same seed); Brax's seed 3 instead.
+  # SMALL=1 drops brax_ppo_s3 (two runs side by side: ~4 minutes, against ~6 for three).
+  NAMES="brax_ppo_s2 ours_s1"
+  run brax_ppo_s2 --steps 40000000 --only brax --brax-num-evals 12 --brax-seed 2 &
+  # shellcheck disable=SC2086
+  run ours_s1 --steps 40000000 --only ppo $BRAX --set seed=1 &
+  if [ "${SMALL:-0}" != 1 ]; then
+    NAMES="$NAMES brax_ppo_s3"
+    run brax_ppo_s3 --steps 40000000 --only brax --brax-num-evals 12 --brax-seed 3 &
+  fi
 else
   NAMES="bi_brax_me1_s0 bi_brax_me1_s1"
   # 20-step sequences hold whole 5-step GAE windows, as recompute_advantages=minibatch needs.
