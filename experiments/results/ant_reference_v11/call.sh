@@ -44,6 +44,10 @@ elif [ "${PART:-A}" = C ]; then
     NAMES="$NAMES brax_ppo_s3"
     run brax_ppo_s3 --steps 40000000 --only brax --brax-num-evals 12 --brax-seed 3 &
   fi
+elif [ "${PART:-A}" = D ]; then
+  # Session 24, the shortest: Brax's PPO seed 2 alone (~3 minutes on an idle GPU).
+  NAMES="brax_ppo_s2"
+  run brax_ppo_s2 --steps 40000000 --only brax --brax-num-evals 12 --brax-seed 2 &
 else
   NAMES="bi_brax_me1_s0 bi_brax_me1_s1"
   # 20-step sequences hold whole 5-step GAE windows, as recompute_advantages=minibatch needs.
