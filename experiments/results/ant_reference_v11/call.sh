@@ -24,37 +24,29 @@ run() {  # run NAME ARGS...: one experiments.brax_reference process, its log and
     --eval-every 10 --out "$OUT/$d" "$@" > "$OUT/$d/log.txt" 2>&1
   echo "$d rc $? at $(( $(date +%s) - T0 )) s" >> "$OUT/timeline.txt"
 }
+NAMES=""
+start() {  # start NAME ARGS...: run in the background, NAME tabled at the end
+  NAMES="$NAMES $1"; run "$@" &
+}
+brax_seed() { start "brax_ppo_s$1" --steps 40000000 --only brax --brax-num-evals 12 --brax-seed "$1"; }
+# shellcheck disable=SC2086  # BRAX is a list of words
+ours_seed() { start "ours_s$1" --steps 40000000 --only ppo $BRAX --set seed="$1"; }
 if [ "${PART:-A}" = A ]; then
-  NAMES="brax_ppo_s1 brax_ppo_s2 ours_s0 ours_s1"
-  run brax_ppo_s1 --steps 40000000 --only brax --brax-num-evals 12 --brax-seed 1 &
-  run brax_ppo_s2 --steps 40000000 --only brax --brax-num-evals 12 --brax-seed 2 &
-  # shellcheck disable=SC2086  # BRAX is a list of words
-  run ours_s0 --steps 40000000 --only ppo $BRAX &
-  # shellcheck disable=SC2086
-  run ours_s1 --steps 40000000 --only ppo $BRAX --set seed=1 &
+  brax_seed 1; brax_seed 2; ours_seed 0; ours_seed 1
 elif [ "${PART:-A}" = C ]; then
   # Session 24: only PART=A's new runs, for a short call. brax_ppo_s1 is v8's run again and
   # ours_s0 is v10's brax_normbefore_s0 again (same config, same seed); Brax's seed 3 instead.
   # SMALL=1 drops brax_ppo_s3 (two runs side by side: ~4 minutes, against ~6 for three).
-  NAMES="brax_ppo_s2 ours_s1"
-  run brax_ppo_s2 --steps 40000000 --only brax --brax-num-evals 12 --brax-seed 2 &
-  # shellcheck disable=SC2086
-  run ours_s1 --steps 40000000 --only ppo $BRAX --set seed=1 &
-  if [ "${SMALL:-0}" != 1 ]; then
-    NAMES="$NAMES brax_ppo_s3"
-    run brax_ppo_s3 --steps 40000000 --only brax --brax-num-evals 12 --brax-seed 3 &
-  fi
+  brax_seed 2; ours_seed 1
+  [ "${SMALL:-0}" = 1 ] || brax_seed 3
 elif [ "${PART:-A}" = D ]; then
-  # Session 24, the shortest: Brax's PPO seed 2 alone (~3 minutes on an idle GPU).
-  NAMES="brax_ppo_s2"
-  run brax_ppo_s2 --steps 40000000 --only brax --brax-num-evals 12 --brax-seed 2 &
+  brax_seed 2  # session 24, the shortest: Brax's PPO seed 2 alone (~3 minutes on an idle GPU)
 else
-  NAMES="bi_brax_me1_s0 bi_brax_me1_s1"
   # 20-step sequences hold whole 5-step GAE windows, as recompute_advantages=minibatch needs.
   # shellcheck disable=SC2086
-  run bi_brax_me1_s0 --steps 20000000 --only bi --bi-seq-len 20 $BRAX --set model_epochs=1 &
+  start bi_brax_me1_s0 --steps 20000000 --only bi --bi-seq-len 20 $BRAX --set model_epochs=1
   # shellcheck disable=SC2086
-  run bi_brax_me1_s1 --steps 20000000 --only bi --bi-seq-len 20 $BRAX --set model_epochs=1 --set seed=1 &
+  start bi_brax_me1_s1 --steps 20000000 --only bi --bi-seq-len 20 $BRAX --set model_epochs=1 --set seed=1
 fi
 wait
 for d in $NAMES; do
