@@ -3,11 +3,13 @@
     python -m benchmarks.compile_flags --methods bi:model_epochs=1 --out DIR \\
         --base=--xla_gpu_autotune_level=0 \\
         --set no_unroll=--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_NO_UNROLL \\
-        --set cheap_llvm=--xla_llvm_disable_expensive_passes=true
+        --set cheap_llvm=--xla_llvm_disable_expensive_passes=true \\
+        --set threefry_kernel=JAX_THREEFRY_GPU_KERNEL_LOWERING=1
 
 XLA reads ``XLA_FLAGS`` once per process, when it starts its backend, so each flag set runs
 ``benchmarks.compile_probe`` in a process of its own. Each process gets the base flags plus
-that set's flags, and a fresh compilation cache, so its compile_s is a compilation. The set
+that set's flags (an upper-case ``NAME=VALUE`` among them is an environment variable, for
+JAX's own options: ``lane_environment``), and a fresh compilation cache, so its compile_s is a compilation. The set
 ``base`` (the base flags alone) always runs first, as the reference. ``--lanes N`` runs N
 processes at a time. Their compiles share the host's cores, and their timed updates share
 the device, so use lanes > 1 only where the host has cores to spare, and read the steps/s
@@ -34,6 +36,7 @@ import sys
 from benchmarks import measure
 
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+_VARIABLE = re.compile(r"^[A-Z][A-Z0-9_]*=")
 
 
 def parse_set(spec: str) -> tuple[str, str]:
@@ -47,16 +50,21 @@ def parse_set(spec: str) -> tuple[str, str]:
 def lane_environment(flags: str, lanes: int, environ: dict[str, str]) -> dict[str, str]:
     """The environment of one set's process: ``flags`` as XLA_FLAGS and a share of the GPU.
 
-    Without a share, the second of two concurrent processes could not preallocate its 75%.
+    A token ``NAME=VALUE`` with an upper-case NAME (``JAX_THREEFRY_GPU_KERNEL_LOWERING=1``)
+    is an environment variable of that process, not an XLA flag: JAX reads its own options
+    (``jax_...``) from such variables, so a set can compare those too. Without a share, the
+    second of two concurrent processes could not preallocate its 75%.
     """
-    env = {**environ, "XLA_FLAGS": flags}
+    tokens = flags.split()
+    variables = dict(t.split("=", 1) for t in tokens if _VARIABLE.match(t))
+    env = {**environ, **variables, "XLA_FLAGS": " ".join(t for t in tokens if not _VARIABLE.match(t))}
     if lanes > 1 and "XLA_PYTHON_CLIENT_MEM_FRACTION" not in environ:
         env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / lanes:.2f}"
     return env
 
 
-def run_set(name: str, env: dict[str, str], probe_args: list[str], out_dir: str, timeout_s: float) -> dict:
-    """One compile_probe process in ``env``; its rows, or its exit status and log tail."""
+def run_set(name: str, flags: str, env: dict[str, str], probe_args: list[str], out_dir: str, timeout_s: float) -> dict:
+    """One compile_probe process in ``env`` (made from ``flags``); its rows, or its exit status and log tail."""
     path = os.path.join(out_dir, f"{name}.json")
     log = os.path.join(out_dir, f"{name}.log")
     if os.path.exists(path):  # a JSON left by an earlier run must not stand in for this one's
@@ -73,13 +81,13 @@ def run_set(name: str, env: dict[str, str], probe_args: list[str], out_dir: str,
             rows = json.load(f)["rows"]
     with open(log) as f:
         tail = f.read()[-600:]
-    return dict(name=name, flags=env["XLA_FLAGS"], rc=rc, rows=rows, log_tail=None if rows else tail)
+    return dict(name=name, flags=flags, rc=rc, rows=rows, log_tail=None if rows else tail)
 
 
 def table(results: list[dict]) -> str:
     """Markdown: one line per flag set and method; compile as a ratio to the base set's."""
     base = {r["name"]: r["compile_s"] for r in next((x["rows"] for x in results if x["name"] == "base"), [])}
-    lines = ["| set | XLA_FLAGS | method | compile s | × base | steps/s |", "|---|---|---|---|---|---|"]
+    lines = ["| set | flags | method | compile s | × base | steps/s |", "|---|---|---|---|---|---|"]
     for result in results:
         if not result["rows"]:
             lines.append(f"| {result['name']} | `{result['flags']}` | — | failed (rc {result['rc']}) | | |")
@@ -116,17 +124,11 @@ def main(argv=None) -> int:
     probe_args += ["--env", args.env] if args.env else []
     probe_args += ["--num-envs", str(args.num_envs)] if args.num_envs else []
     with concurrent.futures.ThreadPoolExecutor(args.lanes) as pool:
-        futures = [
-            pool.submit(
-                run_set,
-                name,
-                lane_environment(f"{args.base} {flags}".strip(), args.lanes, dict(os.environ)),
-                probe_args,
-                args.out,
-                args.timeout,
-            )
-            for name, flags in sets
-        ]
+        futures = []
+        for name, flags in sets:
+            flags = f"{args.base} {flags}".strip()
+            env = lane_environment(flags, args.lanes, dict(os.environ))
+            futures.append(pool.submit(run_set, name, flags, env, probe_args, args.out, args.timeout))
         results = [f.result() for f in futures]
     text = table(results)
     with open(os.path.join(args.out, "table.md"), "w") as f:

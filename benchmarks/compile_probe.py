@@ -137,7 +137,18 @@ def main(argv=None) -> None:
         jax.config.update("jax_enable_compilation_cache", False)
 
     flags = os.environ.get("XLA_FLAGS", "")
-    meta = report.metadata({"methods": methods, "env": env, "num_envs": num_envs, "xla_flags": flags, "parts": parts})
+    # JAX's own options set through the environment (compile_flags' NAME=VALUE tokens).
+    jax_environment = {k: v for k, v in sorted(os.environ.items()) if k.startswith("JAX_")}
+    meta = report.metadata(
+        {
+            "methods": methods,
+            "env": env,
+            "num_envs": num_envs,
+            "xla_flags": flags,
+            "jax_environment": jax_environment,
+            "parts": parts,
+        }
+    )
     rows = []
 
     def write():  # after every row, so that a call cut short keeps what it measured
@@ -155,12 +166,10 @@ def main(argv=None) -> None:
     for method in methods:
         row = measure.measure_trainer(sizes, method, env, num_envs)
         row["xla_flags"] = flags
+        row["jax_environment"] = jax_environment
         rows.append(row)
-        print(
-            f"{method} [XLA_FLAGS={flags or 'default'}]: compile {row['compile_s']:.1f} s, "
-            f"{row['steps_per_s']:,.0f} steps/s",
-            flush=True,
-        )
+        settings = " ".join([f"XLA_FLAGS={flags or 'default'}"] + [f"{k}={v}" for k, v in jax_environment.items()])
+        print(f"{method} [{settings}]: compile {row['compile_s']:.1f} s, {row['steps_per_s']:,.0f} steps/s", flush=True)
         write()
 
 

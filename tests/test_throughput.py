@@ -107,6 +107,9 @@ def test_compile_flags_checks_its_sets_and_tables_each_against_the_base(capsys, 
     assert "| bad | `--x --z` | — | failed (rc -6) | | |" in lines
     # Concurrent processes each get a share of the GPU, unless the caller chose one.
     assert compile_flags.lane_environment("--x", 1, {"A": "1"}) == {"A": "1", "XLA_FLAGS": "--x"}
+    # An upper-case NAME=VALUE token is an environment variable (JAX's options), not an XLA flag.
+    env = compile_flags.lane_environment("--x JAX_THREEFRY_GPU_KERNEL_LOWERING=1 --y=Z", 1, {})
+    assert env == {"XLA_FLAGS": "--x --y=Z", "JAX_THREEFRY_GPU_KERNEL_LOWERING": "1"}
     assert compile_flags.lane_environment("--x", 3, {})["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.30"
     mine = {"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.2"}
     assert compile_flags.lane_environment("--x", 3, mine)["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.2"
