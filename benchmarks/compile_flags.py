@@ -19,6 +19,10 @@ with lanes > 1 each process is given ``XLA_PYTHON_CLIENT_MEM_FRACTION`` = 0.9 / 
 table (compile s and steps/s per set and method, and compile as a ratio to ``base``) is
 printed last and written to ``DIR/table.md``.
 
+``--parts train_fn`` (any of ``compile_probe``'s parts) compiles without running anything,
+so the processes take next to no device memory or time: a comparison of compile times that
+can share a device with other work (its compile times then share the host's cores too).
+
 An unknown flag makes XLA abort its process; that set's row then reports the process's exit
 status and the tail of its log instead of numbers.
 """
@@ -33,7 +37,7 @@ import re
 import subprocess
 import sys
 
-from benchmarks import measure
+from benchmarks import compile_probe, measure
 
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
 _VARIABLE = re.compile(r"^[A-Z][A-Z0-9_]*=")
@@ -85,7 +89,9 @@ def run_set(name: str, flags: str, env: dict[str, str], probe_args: list[str], o
 
 
 def table(results: list[dict]) -> str:
-    """Markdown: one line per flag set and method; compile as a ratio to the base set's."""
+    """Markdown: one line per flag set and method (or method/part, with ``--parts``); compile as
+    a ratio to the base set's. A compile-only row (``--parts``) has no steps/s: its optimized
+    module's instruction count stands there instead."""
     base = {r["name"]: r["compile_s"] for r in next((x["rows"] for x in results if x["name"] == "base"), [])}
     lines = ["| set | flags | method | compile s | × base | steps/s |", "|---|---|---|---|---|---|"]
     for result in results:
@@ -93,10 +99,19 @@ def table(results: list[dict]) -> str:
             lines.append(f"| {result['name']} | `{result['flags']}` | — | failed (rc {result['rc']}) | | |")
         for row in result["rows"]:
             ratio = row["compile_s"] / base[row["name"]] if row["name"] in base else float("nan")
-            lines.append(
-                f"| {result['name']} | `{result['flags']}` | {row['name']} | {row['compile_s']:.1f} | "
-                f"{ratio:.2f} | {row['steps_per_s']:,.0f} |"
+            if "steps_per_s" in row:
+                speed = f"{row['steps_per_s']:,.0f}"
+            else:
+                speed = f"— ({row['hlo_instructions']:,} HLO instructions)"
+            cells = (
+                result["name"],
+                f"`{result['flags']}`",
+                row["name"],
+                f"{row['compile_s']:.1f}",
+                f"{ratio:.2f}",
+                speed,
             )
+            lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -107,6 +122,11 @@ def main(argv=None) -> int:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=FLAGS", help="a flag set, repeatable")
     parser.add_argument("--lanes", type=int, default=1, help="processes at a time (see the module docstring)")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds per process")
+    parser.add_argument(
+        "--parts",
+        default=None,
+        help="passed to compile_probe: compile these parts only (e.g. train_fn), nothing runs on the device",
+    )
     measure.add_trainer_size_arguments(parser)  # passed on to compile_probe
     parser.add_argument("--out", required=True, help="a folder for the JSON, logs and table")
     args = parser.parse_args(argv)
@@ -119,10 +139,15 @@ def main(argv=None) -> int:
         parser.error(f"--set names must differ; got {names}")
     if args.lanes < 1:
         parser.error(f"--lanes {args.lanes}: must be at least 1")
+    try:
+        compile_probe.parse_parts(args.parts)
+    except ValueError as error:
+        parser.error(str(error))
     os.makedirs(args.out, exist_ok=True)
     probe_args = ["--methods", args.methods] + (["--tiny"] if args.tiny else [])
     probe_args += ["--env", args.env] if args.env else []
     probe_args += ["--num-envs", str(args.num_envs)] if args.num_envs else []
+    probe_args += ["--parts", args.parts] if args.parts else []
     with concurrent.futures.ThreadPoolExecutor(args.lanes) as pool:
         futures = []
         for name, flags in sets:

@@ -91,7 +91,12 @@ def test_compile_flags_checks_its_sets_and_tables_each_against_the_base(capsys, 
     for bad in ("noflags", "base=--a", "two words=--a"):
         with pytest.raises(ValueError, match="NAME=FLAGS"):
             compile_flags.parse_set(bad)
-    for argv, message in ((["--set", "a=--x", "--set", "a=--y"], "must differ"), (["--lanes", "0"], "--lanes")):
+    bad_argvs = (
+        (["--set", "a=--x", "--set", "a=--y"], "must differ"),
+        (["--lanes", "0"], "--lanes"),
+        (["--parts", "train_fn,nope"], "unknown ['nope']"),
+    )
+    for argv, message in bad_argvs:
         with pytest.raises(SystemExit):
             compile_flags.main([*argv, "--out", str(tmp_path)])
         assert message in capsys.readouterr().err
@@ -105,6 +110,10 @@ def test_compile_flags_checks_its_sets_and_tables_each_against_the_base(capsys, 
     assert "| fast | `--x --y` | bi | 60.0 | 0.75 | 1,000 |" in lines
     assert "| fast | `--x --y` | ppo | 40.0 | 1.00 | 1,000 |" in lines
     assert "| bad | `--x --z` | — | failed (rc -6) | | |" in lines
+    compile_only = [
+        dict(name="base", flags="", rc=0, rows=[dict(name="bi/train_fn", compile_s=50.0, hlo_instructions=1234)])
+    ]
+    assert "| base | `` | bi/train_fn | 50.0 | 1.00 | — (1,234 HLO instructions) |" in compile_flags.table(compile_only)
     # Concurrent processes each get a share of the GPU, unless the caller chose one.
     assert compile_flags.lane_environment("--x", 1, {"A": "1"}) == {"A": "1", "XLA_FLAGS": "--x"}
     # An upper-case NAME=VALUE token is an environment variable (JAX's options), not an XLA flag.
