@@ -7,12 +7,20 @@ runs on the ``mjx`` backend unless asked otherwise; ``swimmer`` exists only on B
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import io
 import types
 import warnings
 
 import jax
 import jax.numpy as jnp
+
+# mujoco-mjx prints "Failed to import warp: ..." to stdout when its optional Warp backend is
+# not installed (it then runs without it). We never use Warp, and that line before every
+# command's output reads like an error, so the import that triggers it is kept quiet.
+with contextlib.redirect_stdout(io.StringIO()):
+    import mujoco.mjx  # noqa: F401
 from brax import envs as brax_envs
 from brax.envs.base import Env
 
