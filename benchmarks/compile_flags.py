@@ -19,6 +19,10 @@ with lanes > 1 each process is given ``XLA_PYTHON_CLIENT_MEM_FRACTION`` = 0.9 / 
 table (compile s and steps/s per set and method, and compile as a ratio to ``base``) is
 printed last and written to ``DIR/table.md``.
 
+Every process imports bippo_jax, whose GPU compile defaults (``bippo_jax/__init__.py``: Triton
+gemm off, the threefry kernel lowering) then hold in every set, the base included, unless a set
+says otherwise; ``--base=BIPPO_JAX_GPU_DEFAULTS=0`` compares against XLA's and JAX's own defaults.
+
 ``--parts train_fn`` (any of ``compile_probe``'s parts) compiles without running anything,
 so the processes take next to no device memory or time: a comparison of compile times that
 can share a device with other work (its compile times then share the host's cores too).

@@ -74,6 +74,10 @@ def metadata(config: dict[str, Any]) -> dict[str, Any]:
         "git_commit": git_commit(),
         "git_dirty": None if status is None else bool(status),
         "command": sys.argv,
+        # XLA_FLAGS as the backends read them (bippo_jax adds its GPU defaults on import) and
+        # the threefry lowering, the other of those defaults (a JAX option, not an XLA flag).
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "threefry_gpu_kernel_lowering": bool(jax.config.jax_threefry_gpu_kernel_lowering),
         "config": config,
     }
 

@@ -38,6 +38,55 @@ if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
         pass
 
 
+# GPU compile defaults (issue 5; benchmarks/README.md, session 25). On an H100, BI-PPO's
+# train_fn at the headline layout (Ant, 4096 envs, model_epochs=1, autotune 0) compiled in
+# 48.0 s instead of 67.0 s with both, and ran at 459,926 instead of 415,303 steps/s:
+# - XLA compiles matrix products as Triton gemm fusions by default, each its own Triton -> LLVM
+#   -> PTX compile; with Triton gemm off they go to cuBLAS, which needs no code generation
+#   (alone: compile x0.82 on a shared host).
+# - JAX lowers every threefry hash on the GPU as 20 unrolled rounds, inlined at each of the
+#   program's ~30 call sites; the kernel lowering makes each one custom call computing the same
+#   bits (alone: compile x0.86).
+# Neither changes a CPU program or any number a program computes but through XLA's choice of
+# matrix-product kernels. XLA reads XLA_FLAGS when JAX starts its backends, so the flag is added
+# to the environment here, before that; a setting of either the user made (in XLA_FLAGS or as
+# JAX_THREEFRY_GPU_KERNEL_LOWERING) wins, and BIPPO_JAX_GPU_DEFAULTS=0 leaves both alone.
+GPU_XLA_FLAGS = {"xla_gpu_enable_triton_gemm": "false"}
+GPU_DEFAULTS_VARIABLE = "BIPPO_JAX_GPU_DEFAULTS"
+
+
+def _backends_started() -> bool:
+    try:
+        from jax._src import xla_bridge as _xla_bridge
+
+        return _xla_bridge.backends_are_initialized()
+    except (ImportError, AttributeError):  # a jax without this private helper: assume not yet
+        return False
+
+
+def _apply_gpu_defaults() -> None:
+    if _os.environ.get(GPU_DEFAULTS_VARIABLE, "1") == "0":
+        return
+    import jax as _jax
+
+    user_flags = _os.environ.get("XLA_FLAGS", "")
+    added = [f"--{name}={value}" for name, value in GPU_XLA_FLAGS.items() if name not in user_flags]
+    if added and not _backends_started():
+        _os.environ["XLA_FLAGS"] = " ".join([*added, user_flags]).strip()
+    elif added and _jax.default_backend() == "gpu":  # too late for XLA_FLAGS; only a GPU cares
+        _warnings.warn(
+            f"bippo_jax was imported after JAX started its backends, so its GPU compile default "
+            f"{' '.join(added)} does not apply; import bippo_jax first, or set it in XLA_FLAGS",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    if "JAX_THREEFRY_GPU_KERNEL_LOWERING" not in _os.environ:
+        _jax.config.update("jax_threefry_gpu_kernel_lowering", True)
+
+
+_apply_gpu_defaults()
+
+
 def __getattr__(name: str):
     # Imported on first use, so that importing bippo_jax sets the variable above before JAX loads.
     if name == "load_policy":

@@ -10,20 +10,21 @@ code, not the math (no threshold depends on them):
 - XLA's older CPU loop emitters instead of its new fusion emitters: on top of level 0, a
   tiny BI-PPO train_fn on MJX compiled in 23.3 s instead of 45.9 s, and its env step alone
   in 5.6 s instead of 12.0 s (jaxlib 0.10.2, 2-core VM; `benchmarks/results/
-  cpu-compile-flags-2026-12-17.md`). The flag exists in the jaxlib that constraints.txt pins;
-  XLA aborts on a flag it does not know, so a jaxlib upgrade must keep it or drop it here.
+  cpu-compile-flags-2026-12-17.md`). The flag exists in the jaxlib that constraints.txt pins
+  (0.10.2) and not in 0.11.2 (XLA aborts on a flag it does not know; seen on the GPU machine
+  in session 25), so it is set only for a jaxlib older than 0.11.
 
 A user's own XLA_FLAGS are kept and win.
 """
 
 from __future__ import annotations
 
+import importlib.metadata
 import os
 
-_FAST_COMPILE = {
-    "xla_backend_optimization_level": "0",
-    "xla_cpu_use_fusion_emitters": "false",
-}
+_FAST_COMPILE = {"xla_backend_optimization_level": "0"}
+if tuple(int(p) for p in importlib.metadata.version("jaxlib").split(".")[:2]) < (0, 11):
+    _FAST_COMPILE["xla_cpu_use_fusion_emitters"] = "false"
 _user_flags = os.environ.get("XLA_FLAGS", "")
 _added = [f"--{name}={value}" for name, value in _FAST_COMPILE.items() if name not in _user_flags]
 os.environ["XLA_FLAGS"] = " ".join([*_added, _user_flags]).strip()

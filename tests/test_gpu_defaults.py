@@ -1,0 +1,55 @@
+"""``import bippo_jax`` sets its GPU compile defaults, unless the user set them first.
+
+Each case imports bippo_jax in a fresh interpreter (the defaults act at import, before JAX
+starts its backends) and reads back what XLA and JAX will use; nothing compiles.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+READ_BACK = """
+import json, os
+import bippo_jax, jax
+print(json.dumps({"xla_flags": os.environ.get("XLA_FLAGS", ""),
+                  "threefry": jax.config.jax_threefry_gpu_kernel_lowering}))
+"""
+VARIABLES = ("XLA_FLAGS", "JAX_THREEFRY_GPU_KERNEL_LOWERING", "BIPPO_JAX_GPU_DEFAULTS")
+
+
+def read_back(**environment: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in VARIABLES}
+    result = subprocess.run(
+        [sys.executable, "-c", READ_BACK], env={**env, **environment}, capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize(
+    "environment, flags, threefry",
+    [
+        ({}, "--xla_gpu_enable_triton_gemm=false", True),
+        # The user's flags are kept, after the default.
+        (
+            {"XLA_FLAGS": "--xla_cpu_enable_fast_math=false"},
+            "--xla_gpu_enable_triton_gemm=false --xla_cpu_enable_fast_math=false",
+            True,
+        ),
+        # A choice the user made wins.
+        (
+            {"XLA_FLAGS": "--xla_gpu_enable_triton_gemm=true", "JAX_THREEFRY_GPU_KERNEL_LOWERING": "0"},
+            "--xla_gpu_enable_triton_gemm=true",
+            False,
+        ),
+        # And the defaults can be switched off as a whole.
+        ({"BIPPO_JAX_GPU_DEFAULTS": "0"}, "", False),
+    ],
+)
+def test_import_sets_the_gpu_compile_defaults_unless_the_user_chose(environment, flags, threefry):
+    assert read_back(**environment) == {"xla_flags": flags, "threefry": threefry}
