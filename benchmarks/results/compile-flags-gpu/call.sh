@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Session 25 (prepared): issue 5's compile target, compile only, so that it can share a device
+# Session 25 (run 2026-12-17 on an H100 beside ant_reference_v11 PART=C; results in the shared-* folder): issue 5's compile target, compile only, so that it can share a device
 # call with training runs (ant_reference_v11's PART=C). One compile_probe process per flag set
 # compiles BI's train_fn (bi:model_epochs=1, Ant, 4096 envs) without running it, six at a time,
 # beside one --parts probe (where the compile goes). Nothing here takes device time or more
