@@ -21,21 +21,28 @@ __version__ = "0.1.0"
 # the CPU client's pool (GPU work is unaffected) and is read when JAX first starts a backend,
 # so it must be set before any JAX computation; a value the user set is kept.
 CPU_THREADS_VARIABLE = "PJRT_NPROC"
-if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
-    _os.environ[CPU_THREADS_VARIABLE] = "1"
+
+
+def _backends_started() -> bool:
+    """Whether JAX has started its backends (after which XLA_FLAGS and PJRT_NPROC are read)."""
     try:
         from jax._src import xla_bridge as _xla_bridge
 
-        if _xla_bridge.backends_are_initialized():
-            _warnings.warn(
-                f"bippo_jax was imported after JAX started its backends, so {CPU_THREADS_VARIABLE}=1 (which "
-                "avoids a jaxlib CPU deadlock in batched Cholesky/QR) does not apply; import bippo_jax first "
-                f"or set {CPU_THREADS_VARIABLE}=1 in the environment",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-    except (ImportError, AttributeError):  # a jax without this private helper: nothing to check
-        pass
+        return _xla_bridge.backends_are_initialized()
+    except (ImportError, AttributeError):  # a jax without this private helper: assume not yet
+        return False
+
+
+if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
+    _os.environ[CPU_THREADS_VARIABLE] = "1"
+    if _backends_started():
+        _warnings.warn(
+            f"bippo_jax was imported after JAX started its backends, so {CPU_THREADS_VARIABLE}=1 (which "
+            "avoids a jaxlib CPU deadlock in batched Cholesky/QR) does not apply; import bippo_jax first "
+            f"or set {CPU_THREADS_VARIABLE}=1 in the environment",
+            RuntimeWarning,
+            stacklevel=2,
+        )
 
 
 # GPU compile defaults (issue 5; benchmarks/README.md, session 25). On an H100, BI-PPO's
@@ -53,15 +60,6 @@ if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
 # JAX_THREEFRY_GPU_KERNEL_LOWERING) wins, and BIPPO_JAX_GPU_DEFAULTS=0 leaves both alone.
 GPU_XLA_FLAGS = {"xla_gpu_enable_triton_gemm": "false"}
 GPU_DEFAULTS_VARIABLE = "BIPPO_JAX_GPU_DEFAULTS"
-
-
-def _backends_started() -> bool:
-    try:
-        from jax._src import xla_bridge as _xla_bridge
-
-        return _xla_bridge.backends_are_initialized()
-    except (ImportError, AttributeError):  # a jax without this private helper: assume not yet
-        return False
 
 
 def _apply_gpu_defaults() -> None:
