@@ -62,13 +62,23 @@ GPU_XLA_FLAGS = {"xla_gpu_enable_triton_gemm": "false"}
 GPU_DEFAULTS_VARIABLE = "BIPPO_JAX_GPU_DEFAULTS"
 
 
+def xla_flag_names(flags: str) -> set[str]:
+    """The flag names an XLA_FLAGS string sets: ``"--a=1 --b"`` -> ``{"a", "b"}``.
+
+    Whole names, so that a default is kept off only by the user's own setting of that very
+    flag (``--xla_gpu_enable_triton_gemm_any`` does not name ``xla_gpu_enable_triton_gemm``).
+    """
+    return {token.lstrip("-").split("=", 1)[0] for token in flags.split() if token.startswith("-")}
+
+
 def _apply_gpu_defaults() -> None:
     if _os.environ.get(GPU_DEFAULTS_VARIABLE, "1") == "0":
         return
     import jax as _jax
 
     user_flags = _os.environ.get("XLA_FLAGS", "")
-    added = [f"--{name}={value}" for name, value in GPU_XLA_FLAGS.items() if name not in user_flags]
+    named = xla_flag_names(user_flags)
+    added = [f"--{name}={value}" for name, value in GPU_XLA_FLAGS.items() if name not in named]
     if added and not _backends_started():
         _os.environ["XLA_FLAGS"] = " ".join([*added, user_flags]).strip()
     elif added and _jax.default_backend() == "gpu":  # too late for XLA_FLAGS; only a GPU cares

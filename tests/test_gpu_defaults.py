@@ -41,6 +41,12 @@ def read_back(**environment: str) -> dict:
             "--xla_gpu_enable_triton_gemm=false --xla_cpu_enable_fast_math=false",
             True,
         ),
+        # A flag whose name merely contains the default's is another flag: the default stays.
+        (
+            {"XLA_FLAGS": "--xla_gpu_enable_triton_gemm_any=true"},
+            "--xla_gpu_enable_triton_gemm=false --xla_gpu_enable_triton_gemm_any=true",
+            True,
+        ),
         # A choice the user made wins.
         (
             {"XLA_FLAGS": "--xla_gpu_enable_triton_gemm=true", "JAX_THREEFRY_GPU_KERNEL_LOWERING": "0"},
@@ -53,3 +59,10 @@ def read_back(**environment: str) -> dict:
 )
 def test_import_sets_the_gpu_compile_defaults_unless_the_user_chose(environment, flags, threefry):
     assert read_back(**environment) == {"xla_flags": flags, "threefry": threefry}
+
+
+def test_xla_flag_names_reads_whole_names():
+    from bippo_jax import xla_flag_names
+
+    assert xla_flag_names("--a=1  --b_c --a_d=x=y junk") == {"a", "b_c", "a_d"}
+    assert xla_flag_names("") == set()
