@@ -239,22 +239,30 @@ def measure_trainer(sizes: Sizes, method: str, env_name: str, num_envs: int, num
     )  # fmt: skip
 
 
-def measure_brax(sizes: Sizes, env_name: str, num_envs: int) -> dict | None:
+def brax_settings(sizes: Sizes, env_name: str, num_envs: int) -> dict | None:
+    """Brax's published Ant settings at the benchmark's sample layout: epochs of ``updates``
+    training steps, the first WARMUP_EPOCHS of which compile and the last is measured (None
+    where Brax's rollouts per update do not fit the env count or the layout)."""
     rollouts = sizes.brax_batch_size * sizes.num_minibatches
     if rollouts % num_envs or sizes.steps_per_update % rollouts:
         print(f"  brax_ppo skipped: its {rollouts} rollouts per update do not fit {num_envs} envs / the layout")
         return None
-    settings = {
+    return {
         **brax_ppo.PUBLISHED_ANT,
         "num_envs": num_envs,
         "batch_size": sizes.brax_batch_size,
         "num_minibatches": sizes.num_minibatches,
         "unroll_length": sizes.steps_per_update // rollouts,
         "episode_length": sizes.episode_length,
-        # Epochs of `updates` training steps: the warm-up ones compile, the last is measured.
         "num_timesteps": (brax_ppo.WARMUP_EPOCHS + 1) * sizes.updates * sizes.steps_per_update,
         "num_evals": brax_ppo.WARMUP_EPOCHS + 2,
     }
+
+
+def measure_brax(sizes: Sizes, env_name: str, num_envs: int) -> dict | None:
+    settings = brax_settings(sizes, env_name, num_envs)
+    if settings is None:
+        return None
     result = brax_ppo.train(env_name, settings, run_evals=False)
     obs_dim, _ = env_dims(env_name, sizes.episode_length)
     return make_row(

@@ -2,6 +2,7 @@
 
     python -m benchmarks.profile_trainer --method bi --out DIR        # GPU sizes (Ant, 4096 envs)
     python -m benchmarks.profile_trainer --method bi --tiny --out DIR # the CPU's sizes
+    python -m benchmarks.profile_trainer --method brax --out DIR      # Brax's PPO, same layout
 
 The trainer is built as the benchmark's trainer rows are (``measure.trainer_config``),
 compiled ahead of time (compile_s), called once to warm up (run_s, steps/s), then once
@@ -12,6 +13,10 @@ rollout's ``env_step``, BI's ``transition`` and ``kalman_update``, and the updat
 ``replay_steps``; ``[bwd]`` marks the gradient's transposed ops. An event's scope is read
 from the ``op_name`` metadata of its HLO instruction in the compiled program's text (or
 the trace's own ``tf_op`` where it has one).
+
+``--method brax`` traces Brax's PPO at the same layout instead (``measure.brax_settings``):
+one training epoch after the two that compile, read by kernel (Brax names no scopes). The
+summary's ``device_us_per_env_step`` compares the two programs' device work step for step.
 
 Prints the share of device time per scope path and the top kernels, and writes
 ``profile_summary.json`` (plus the trace itself, ``perfetto_trace.json.gz``, when under
@@ -36,7 +41,7 @@ import time
 
 import jax
 
-from benchmarks import measure, report
+from benchmarks import brax_ppo, measure, report
 from bippo_jax.train import make_train
 
 # The library's scopes, outermost first (bippo_jax: rollout.py, train.py, agent.py, belief.py, methods/bi.py).
@@ -146,19 +151,20 @@ def summarize(events: list[dict], thread: dict[tuple, str], names: dict[str, str
     }
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--method", default="bi", help="a method, may carry overrides (bi:key=value)")
-    measure.add_trainer_size_arguments(parser)
-    parser.add_argument("--out", required=True, help="folder for profile_summary.json and the trace")
-    parser.add_argument("--max-trace-mb", type=float, default=40.0)
-    args = parser.parse_args(argv)
-    sizes, env, num_envs = measure.trainer_sizes(args)
+def read_trace(trace_dir: str, out: str, max_trace_mb: float) -> tuple[list[dict], dict[tuple, str]]:
+    """The device events of the Perfetto trace under ``trace_dir``, which is copied into
+    ``out`` if it is no larger than ``max_trace_mb``."""
+    path = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)[0]
+    with gzip.open(path) as f:
+        trace = json.load(f)
+    if os.path.getsize(path) <= max_trace_mb * 2**20:
+        shutil.copy(path, os.path.join(out, "perfetto_trace.json.gz"))
+    return device_events(trace)
+
+
+def profile_ours(args, sizes, env: str, num_envs: int, trace_dir: str) -> dict:
+    """Our trainer: compiled ahead of time, called once to warm up, once more traced."""
     config = measure.trainer_config(sizes, args.method, env, num_envs)  # bad keys fail before compiling
-    os.makedirs(args.out, exist_ok=True)
-
-    measure.use_fresh_compilation_cache("profile-jax-cache-")
-
     train_fn = make_train(config)
     key = jax.random.PRNGKey(config.seed)
     start = time.perf_counter()
@@ -168,32 +174,80 @@ def main(argv=None) -> None:
     start = time.perf_counter()
     jax.block_until_ready(compiled(key))
     run_s = time.perf_counter() - start
-    steps = config.num_updates * config.steps_per_update
-
-    trace_dir = tempfile.mkdtemp(prefix="profile-trace-")
-    atexit.register(shutil.rmtree, trace_dir, ignore_errors=True)
     start = time.perf_counter()
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
         jax.block_until_ready(compiled(key))
     traced_s = time.perf_counter() - start
-    path = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)[0]
-    with gzip.open(path) as f:
-        trace = json.load(f)
-    events, thread = device_events(trace)
+    steps = config.num_updates * config.steps_per_update
+    return dict(names=names, compile_s=compile_s, run_s=run_s, traced_run_s=traced_s, env_steps=steps)
+
+
+def profile_brax(sizes, env: str, num_envs: int, trace_dir: str) -> dict:
+    """Brax's PPO at the benchmark's settings (``measure.brax_settings``): its epochs after
+    the warm-up ones that compile are traced, from the callback that ends the last warm-up
+    epoch to the end of training (one epoch of ``updates`` training steps). Brax's program
+    has no named scopes and its HLO text is not at hand: its time is read by kernel."""
+    settings = measure.brax_settings(sizes, env, num_envs)
+    if settings is None:
+        raise SystemExit(f"Brax's PPO does not fit {num_envs} envs at this layout")
+    callbacks = []
+
+    def on_progress(step, metrics):
+        callbacks.append(time.perf_counter())
+        if len(callbacks) == brax_ppo.WARMUP_EPOCHS:
+            jax.profiler.start_trace(trace_dir, create_perfetto_trace=True)
+
+    try:
+        result = brax_ppo.train(env, settings, run_evals=False, on_progress=on_progress)
+    finally:
+        if len(callbacks) >= brax_ppo.WARMUP_EPOCHS:
+            jax.profiler.stop_trace()
+    traced_s = time.perf_counter() - callbacks[brax_ppo.WARMUP_EPOCHS - 1]
+    return dict(
+        names={},
+        compile_s=result["compile_s"],
+        run_s=result["measured_env_steps"] / result["steps_per_s"],
+        traced_run_s=traced_s,
+        env_steps=result["measured_env_steps"],
+    )
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument(
+        "--method", default="bi", help="a method, may carry overrides (bi:key=value); 'brax' for Brax's PPO"
+    )
+    measure.add_trainer_size_arguments(parser)
+    parser.add_argument("--out", required=True, help="folder for profile_summary.json and the trace")
+    parser.add_argument("--max-trace-mb", type=float, default=40.0)
+    args = parser.parse_args(argv)
+    sizes, env, num_envs = measure.trainer_sizes(args)
+    if args.method != "brax":
+        measure.trainer_config(sizes, args.method, env, num_envs)  # bad keys fail before anything runs
+    os.makedirs(args.out, exist_ok=True)
+
+    measure.use_fresh_compilation_cache("profile-jax-cache-")
+
+    trace_dir = tempfile.mkdtemp(prefix="profile-trace-")
+    atexit.register(shutil.rmtree, trace_dir, ignore_errors=True)
+    if args.method == "brax":
+        timing = profile_brax(sizes, env, num_envs, trace_dir)
+    else:
+        timing = profile_ours(args, sizes, env, num_envs, trace_dir)
+    names = timing.pop("names")
+    events, thread = read_trace(trace_dir, args.out, args.max_trace_mb)
     summary = summarize(events, thread, names)
-    if os.path.getsize(path) <= args.max_trace_mb * 2**20:
-        shutil.copy(path, os.path.join(args.out, "perfetto_trace.json.gz"))
 
     meta = report.metadata(
         {"method": args.method, "env": env, "num_envs": num_envs, "xla_flags": os.environ.get("XLA_FLAGS", "")}
     )
+    steps, run_s = timing["env_steps"], timing["run_s"]
     result = {
         **meta,
-        "compile_s": compile_s,
-        "run_s": run_s,
-        "traced_run_s": traced_s,
-        "env_steps": steps,
+        **timing,
         "steps_per_s": steps / run_s,
+        # device time per env step of the traced call: comparable between our trainer and Brax's
+        "device_us_per_env_step": summary["device_us"] / steps,
         "hlo_instructions_named": len(names),
         **summary,
     }
@@ -201,12 +255,12 @@ def main(argv=None) -> None:
         json.dump(result, f, indent=2)
 
     print(
-        f"{args.method} on {env}, {num_envs} envs, {meta['device_kind']}: compile {compile_s:.1f} s, "
-        f"{steps / run_s:,.0f} steps/s (call {run_s:.3f} s; traced {traced_s:.3f} s)"
+        f"{args.method} on {env}, {num_envs} envs, {meta['device_kind']}: compile {timing['compile_s']:.1f} s, "
+        f"{steps / run_s:,.0f} steps/s (call {run_s:.3f} s; traced {timing['traced_run_s']:.3f} s)"
     )
     print(
-        f"device time {summary['device_us'] / 1e6:.3f} s over {', '.join(summary['threads_counted'])}; "
-        f"events per line: {summary['threads']}"
+        f"device time {summary['device_us'] / 1e6:.3f} s ({result['device_us_per_env_step'] * 1e3:.1f} ns per env "
+        f"step) over {', '.join(summary['threads_counted'])}; events per line: {summary['threads']}"
     )
     print("| scope | device s | share |\n|---|---|---|")
     for row in summary["scopes"][:20]:
