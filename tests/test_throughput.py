@@ -218,3 +218,18 @@ def test_suites_measure_the_sweep_methods_and_any_bi_row_brings_the_filter_rows(
     with pytest.raises(SystemExit):
         throughput.parse_args(["--suite", "envs,nope"])
     assert throughput.known_methods("ppo,no_such,bi:model_epochs=1") == ["ppo", "bi:model_epochs=1"]
+
+
+def test_brax_settings_match_the_benchmark_layout():
+    """Brax's rows and profiles run its published settings at our sample layout: the same env
+    steps per update (batch · minibatches · unroll), warm-up epochs plus one measured."""
+    from benchmarks import brax_ppo, measure
+
+    sizes = measure.TINY_SIZES
+    settings = measure.brax_settings(sizes, "inverted_pendulum", sizes.num_envs)
+    assert settings["batch_size"] * settings["num_minibatches"] * settings["unroll_length"] == sizes.steps_per_update
+    assert settings["num_timesteps"] == (brax_ppo.WARMUP_EPOCHS + 1) * sizes.updates * sizes.steps_per_update
+    assert settings["num_evals"] == brax_ppo.WARMUP_EPOCHS + 2
+    assert settings["discounting"] == brax_ppo.PUBLISHED_ANT["discounting"]
+    # 64 rollouts per update do not split over 48 envs: no Brax row rather than another layout
+    assert measure.brax_settings(sizes, "inverted_pendulum", 48) is None
