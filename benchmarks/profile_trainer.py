@@ -162,9 +162,9 @@ def read_trace(trace_dir: str, out: str, max_trace_mb: float) -> tuple[list[dict
     return device_events(trace)
 
 
-def profile_ours(args, sizes, env: str, num_envs: int, trace_dir: str) -> dict:
-    """Our trainer: compiled ahead of time, called once to warm up, once more traced."""
-    config = measure.trainer_config(sizes, args.method, env, num_envs)  # bad keys fail before compiling
+def profile_ours(config, trace_dir: str) -> tuple[dict, dict[str, str]]:
+    """Our trainer: compiled ahead of time, called once to warm up, once more traced.
+    Returns (timings, the compiled program's HLO op names)."""
     train_fn = make_train(config)
     key = jax.random.PRNGKey(config.seed)
     start = time.perf_counter()
@@ -179,14 +179,14 @@ def profile_ours(args, sizes, env: str, num_envs: int, trace_dir: str) -> dict:
         jax.block_until_ready(compiled(key))
     traced_s = time.perf_counter() - start
     steps = config.num_updates * config.steps_per_update
-    return dict(names=names, compile_s=compile_s, run_s=run_s, traced_run_s=traced_s, env_steps=steps)
+    return dict(compile_s=compile_s, run_s=run_s, traced_run_s=traced_s, env_steps=steps), names
 
 
-def profile_brax(sizes, env: str, num_envs: int, trace_dir: str) -> dict:
+def profile_brax(sizes, env: str, num_envs: int, trace_dir: str) -> tuple[dict, dict[str, str]]:
     """Brax's PPO at the benchmark's settings (``measure.brax_settings``): its epochs after
     the warm-up ones that compile are traced, from the callback that ends the last warm-up
     epoch to the end of training (one epoch of ``updates`` training steps). Brax's program
-    has no named scopes and its HLO text is not at hand: its time is read by kernel."""
+    has no named scopes and its HLO text is not at hand (no op names): its time is read by kernel."""
     settings = measure.brax_settings(sizes, env, num_envs)
     if settings is None:
         raise SystemExit(f"Brax's PPO does not fit {num_envs} envs at this layout")
@@ -203,13 +203,13 @@ def profile_brax(sizes, env: str, num_envs: int, trace_dir: str) -> dict:
         if len(callbacks) >= brax_ppo.WARMUP_EPOCHS:
             jax.profiler.stop_trace()
     traced_s = time.perf_counter() - callbacks[brax_ppo.WARMUP_EPOCHS - 1]
-    return dict(
-        names={},
+    timing = dict(
         compile_s=result["compile_s"],
         run_s=result["measured_env_steps"] / result["steps_per_s"],
         traced_run_s=traced_s,
         env_steps=result["measured_env_steps"],
     )
+    return timing, {}
 
 
 def main(argv=None) -> None:
@@ -222,19 +222,18 @@ def main(argv=None) -> None:
     parser.add_argument("--max-trace-mb", type=float, default=40.0)
     args = parser.parse_args(argv)
     sizes, env, num_envs = measure.trainer_sizes(args)
-    if args.method != "brax":
-        measure.trainer_config(sizes, args.method, env, num_envs)  # bad keys fail before anything runs
+    # bad keys fail before anything runs
+    config = None if args.method == "brax" else measure.trainer_config(sizes, args.method, env, num_envs)
     os.makedirs(args.out, exist_ok=True)
 
     measure.use_fresh_compilation_cache("profile-jax-cache-")
 
     trace_dir = tempfile.mkdtemp(prefix="profile-trace-")
     atexit.register(shutil.rmtree, trace_dir, ignore_errors=True)
-    if args.method == "brax":
-        timing = profile_brax(sizes, env, num_envs, trace_dir)
+    if config is None:
+        timing, names = profile_brax(sizes, env, num_envs, trace_dir)
     else:
-        timing = profile_ours(args, sizes, env, num_envs, trace_dir)
-    names = timing.pop("names")
+        timing, names = profile_ours(config, trace_dir)
     events, thread = read_trace(trace_dir, args.out, args.max_trace_mb)
     summary = summarize(events, thread, names)
 

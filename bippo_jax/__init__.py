@@ -71,14 +71,19 @@ def xla_flag_names(flags: str) -> set[str]:
     return {token.lstrip("-").split("=", 1)[0] for token in flags.split() if token.startswith("-")}
 
 
+def missing_xla_flags(flags: str, defaults: dict[str, str]) -> list[str]:
+    """``--name=value`` for each default whose flag ``flags`` does not set (the user's wins)."""
+    named = xla_flag_names(flags)
+    return [f"--{name}={value}" for name, value in defaults.items() if name not in named]
+
+
 def _apply_gpu_defaults() -> None:
     if _os.environ.get(GPU_DEFAULTS_VARIABLE, "1") == "0":
         return
     import jax as _jax
 
     user_flags = _os.environ.get("XLA_FLAGS", "")
-    named = xla_flag_names(user_flags)
-    added = [f"--{name}={value}" for name, value in GPU_XLA_FLAGS.items() if name not in named]
+    added = missing_xla_flags(user_flags, GPU_XLA_FLAGS)
     if added and not _backends_started():
         _os.environ["XLA_FLAGS"] = " ".join([*added, user_flags]).strip()
     elif added and _jax.default_backend() == "gpu":  # too late for XLA_FLAGS; only a GPU cares

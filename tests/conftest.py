@@ -24,14 +24,13 @@ import os
 
 # bippo_jax's import sets its own environment defaults (PJRT_NPROC, the GPU compile flags)
 # and starts no JAX backend, so XLA_FLAGS below still takes effect.
-from bippo_jax import xla_flag_names
+from bippo_jax import missing_xla_flags
 
 _FAST_COMPILE = {"xla_backend_optimization_level": "0"}
 if tuple(int(p) for p in importlib.metadata.version("jaxlib").split(".")[:2]) < (0, 11):
     _FAST_COMPILE["xla_cpu_use_fusion_emitters"] = "false"
 _user_flags = os.environ.get("XLA_FLAGS", "")
-_added = [f"--{name}={value}" for name, value in _FAST_COMPILE.items() if name not in xla_flag_names(_user_flags)]
-os.environ["XLA_FLAGS"] = " ".join([*_added, _user_flags]).strip()
+os.environ["XLA_FLAGS"] = " ".join([*missing_xla_flags(_user_flags, _FAST_COMPILE), _user_flags]).strip()
 
 # Under ``make test``'s worker processes (pytest-xdist, whole files per worker) a long file
 # collected last would run alone at the end. These files each compile several programs

@@ -104,9 +104,9 @@ def test_a_grid_paused_and_resumed_gives_what_the_one_program_gives(protocol, re
         name = jax.tree_util.keystr(path)
         # The host loop and the one program are two XLA compilations, equal only to float32
         # rounding. The belief's NLL amplifies it in the noiseless setting, where Σ is nearly
-        # singular on the observed block: log det Σ and the Mahalanobis term move by ~1e-4
-        # relative there (seen on an AMD EPYC host, 2026-12-20, while every other leaf held
-        # 1e-5). 1e-3 nats per dimension is far below anything the NLL is read for.
+        # singular on the observed block: there it differed by ~1e-4 relative (6e-4 nats, on
+        # an AMD EPYC host, 2026-12-20) while every other leaf held 1e-5. 1e-3 nats per
+        # dimension is far below anything the NLL is read for.
         tolerance = dict(rtol=0, atol=1e-3) if name.endswith((".belief_nll", ".belief_nll_median")) else {}
         np.testing.assert_allclose(a, b, **({"rtol": 1e-5, "atol": 1e-6} | tolerance), err_msg=name)
 

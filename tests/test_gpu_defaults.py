@@ -66,3 +66,11 @@ def test_xla_flag_names_reads_whole_names():
 
     assert xla_flag_names("--a=1  --b_c --a_d=x=y junk") == {"a", "b_c", "a_d"}
     assert xla_flag_names("") == set()
+
+
+def test_missing_xla_flags_keeps_the_users_setting():
+    from bippo_jax import missing_xla_flags
+
+    defaults = {"a": "0", "b": "1"}
+    assert missing_xla_flags("--a=5 --b_c=2", defaults) == ["--b=1"]
+    assert missing_xla_flags("", defaults) == ["--a=0", "--b=1"]
