@@ -310,6 +310,15 @@ def _short_table(summary: dict, programs: list[dict], rows: list[dict]) -> list[
     return lines
 
 
+def _learning_rates(programs) -> str:
+    """``0.0003``, or each task's where they differ (a layout's ``TASK_OVERRIDES``):
+    ``hopper 0.0003, swimmer 0.0001``."""
+    by_task = {p["config"]["env"]: p["config"]["learning_rate"] for p in programs}
+    if len(set(by_task.values())) == 1:
+        return f"{next(iter(by_task.values())):g}"
+    return ", ".join(f"{task} {lr:g}" for task, lr in by_task.items())
+
+
 def _report_lines(summary, programs, rows, table, order, execution, figures) -> list[str]:
     lines = ["# Sweep report", ""]
     if programs:
@@ -320,7 +329,7 @@ def _report_lines(summary, programs, rows, table, order, execution, figures) -> 
             f"- command: `{summary.get('command', '?')}`",
             f"- per run: {programs[0]['steps_per_run']:,} env steps; {c['num_envs']} envs × {c['unroll_length']} steps "
             f"per update, {c['num_minibatches']} minibatches, {c['update_epochs']} epochs, "
-            f"sequences of {c['seq_len']}; "
+            f"sequences of {c['seq_len']}; learning rate {_learning_rates(programs)}; "
             f"mechanism {c['mechanism']}; evaluation of {c['num_eval_envs']} episodes every {c['eval_every']} updates; "
             f"best parameters executed for {summary.get('episodes', '?')} deterministic episodes; "
             f"{summary.get('seeds', '?')} seed(s)",

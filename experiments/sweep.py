@@ -13,8 +13,9 @@ runs the clean setting only. The paper's protocol is the default: evaluate every
 ``eval_every`` updates, keep the best parameters, execute them for 10 deterministic episodes.
 
 Run layout (``--layout gpu``, the default): the ``paper`` preset's PPO (γ 0.99, λ 0.95,
-clip 0.2, lr 3e-4, reward normalization, gradient clipping 0.5 (per part of J), shared first layer, 2×64
-networks, 1000-step episodes) at a sample layout that keeps a vmapped grid busy on one GPU:
+clip 0.2, lr 3e-4 (1e-4 for Swimmer: ``TASK_OVERRIDES``), reward normalization, gradient
+clipping 0.5 (per part of J), shared first layer, 2×64 networks, 1000-step episodes) at a
+sample layout that keeps a vmapped grid busy on one GPU:
 256 envs × 32 steps = 8,192 steps per update (the paper's Baselines used 2,048), 8
 minibatches of 64 sequences of 16 steps, 4 epochs (the paper: 10); an evaluation of 16
 episodes every 20 updates (163,840 steps; the paper saved a model every 2,048 steps).
@@ -107,6 +108,16 @@ LAYOUTS = {
 }
 
 
+# Per-task changes to a layout, each found on the CPU before the task's GPU grid and applied
+# to every method alike (the orderings compare methods under one setup); ``--set`` overrides
+# them. Swimmer: at the layout's lr 3e-4 every method's evaluations peaked at the first one
+# and fell (the oracle 31.8 → −20.8 by 819,200 steps); at 1e-4 they rise steadily for BI, EI
+# and the oracle alike (results/sweep_cpu_swimmer_lr1e-4/, session 28).
+TASK_OVERRIDES = {
+    "gpu": {"swimmer": dict(learning_rate=1e-4)},
+}
+
+
 def settings_for(method: str, etas: list[float], sigmas: list[float], clean: bool) -> list[tuple[float, float]]:
     """The (η, σ) a method runs: the grid, plus the clean setting for Table 1's methods;
     the oracle only the clean setting (it never sees the corruption)."""
@@ -119,7 +130,9 @@ def settings_for(method: str, etas: list[float], sigmas: list[float], clean: boo
 
 
 def program_overrides(layout: str, task: str, method: str, steps: int | None, extra: dict) -> dict:
-    overrides = {**LAYOUTS[layout], "env": task, "method": method, "mechanism": "mar"}
+    """A program's config overrides: the layout, its task's changes, then ``--steps`` and ``--set``."""
+    overrides = {**LAYOUTS[layout], **TASK_OVERRIDES.get(layout, {}).get(task, {})}
+    overrides.update(env=task, method=method, mechanism="mar")
     if steps is not None:
         overrides["total_steps"] = steps
     return {**overrides, **extra}

@@ -119,6 +119,21 @@ def test_sweep_settings_and_plan_validate_before_compiling():
             make_config(sweep.program_overrides(layout, "hopper", method, None, {}))
 
 
+def test_a_task_override_changes_its_task_only_and_yields_to_set():
+    from experiments import report, sweep
+
+    swimmer = sweep.program_overrides("gpu", "swimmer", "bi", None, {})
+    assert swimmer["learning_rate"] == 1e-4 and swimmer["num_envs"] == sweep.LAYOUTS["gpu"]["num_envs"]
+    assert make_config(swimmer).learning_rate == 1e-4
+    assert make_config(sweep.program_overrides("gpu", "hopper", "bi", None, {})).learning_rate == 3e-4
+    assert sweep.program_overrides("gpu", "swimmer", "ppo", None, {"learning_rate": 3e-4})["learning_rate"] == 3e-4
+    assert "learning_rate" not in sweep.program_overrides("tiny", "swimmer", "bi", None, {})
+    # the report names each task's rate where they differ
+    configs = [{"config": {"env": task, "learning_rate": lr}} for task, lr in (("hopper", 3e-4), ("swimmer", 1e-4))]
+    assert report._learning_rates(configs) == "hopper 0.0003, swimmer 0.0001"
+    assert report._learning_rates(configs[:1] * 2) == "0.0003"
+
+
 def test_pooled_mean_and_std_are_those_of_all_episodes():
     from experiments import report
 
