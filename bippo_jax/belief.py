@@ -77,14 +77,22 @@ def precise_matmul(a: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.matmul(a, b, precision=jax.lax.Precision.HIGHEST)
 
 
+def update_jitter(observed_diag: jax.Array, m: jax.Array) -> jax.Array:
+    """The update's jitter: 10 ulp of the observed block's mean variance, plus √tiny.
+
+    ``observed_diag`` is diag(M (Σ̃ + Σε) M), ``m`` the float mask. With Σε = 0 this is the
+    update's only noise: along an eigenvector of Σ̃ with eigenvalue λ the posterior keeps
+    out jitter / (λ + jitter) of the innovation.
+    """
+    scale = jnp.sum(observed_diag) / jnp.maximum(jnp.sum(m), 1.0)
+    return 10.0 * jnp.finfo(observed_diag.dtype).eps * scale + jnp.sqrt(jnp.finfo(observed_diag.dtype).tiny)
+
+
 def _observed_system(cov: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
     """S = M cov M + (I − M) + jitter·M, and the float mask m (1 = observed)."""
     m = mask.astype(cov.dtype)
     observed = cov * (m[:, None] * m[None, :])
-    diag = jnp.diagonal(observed)
-    scale = jnp.sum(diag) / jnp.maximum(jnp.sum(m), 1.0)
-    eps = jnp.finfo(cov.dtype).eps
-    jitter = 10.0 * eps * scale + jnp.sqrt(jnp.finfo(cov.dtype).tiny)
+    jitter = update_jitter(jnp.diagonal(observed), m)
     system = observed + jnp.diag((1.0 - m) + jitter * m)
     return system, m
 
@@ -158,9 +166,7 @@ def condition_sequential(mean, cov, obs, mask, noise_var, unroll: int | bool = 1
     the D components (``True``: a straight-line program, no loop).
     """
     m = mask.astype(cov.dtype)
-    system_diag = m * (jnp.diagonal(cov) + noise_var)
-    scale = jnp.sum(system_diag) / jnp.maximum(jnp.sum(m), 1.0)
-    floor = 10.0 * jnp.finfo(cov.dtype).eps * scale + jnp.sqrt(jnp.finfo(cov.dtype).tiny)
+    floor = update_jitter(m * (jnp.diagonal(cov) + noise_var), m)
 
     def absorb(carry, component):
         mean, cov, log_lik = carry

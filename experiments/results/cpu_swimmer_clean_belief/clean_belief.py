@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bippo_jax import checkpoint
-from bippo_jax.belief import filter_sequence
+from bippo_jax.belief import filter_sequence, update_jitter
 from bippo_jax.config import make_config
 from bippo_jax.evaluate import make_protocol, record_episode
 from bippo_jax.rollout import noise_variance
@@ -38,7 +38,6 @@ noise_var = noise_variance(best.norm, setting.sigma)
 predict, initial = agent.imputer._predict_fn(
     best.params["imputer"], carry_shape.state.norm.mean.shape[-1], agent._first_layer(best.params)
 )
-eps, tiny = np.finfo(np.float32).eps, np.finfo(np.float32).tiny
 for episode_key in range(num_episodes):
     trace = record_episode(
         env, agent, best.params, best.norm, setting, jax.random.PRNGKey(episode_key), config.episode_length
@@ -52,9 +51,14 @@ for episode_key in range(num_episodes):
     obs, clean = np.asarray(inp.obs, np.float64), np.asarray(inp.clean_obs, np.float64)
     mu, prior_mean, prior_cov = (np.asarray(a, np.float64) for a in (post.mean, prior.mean, prior.cov))
     alive = np.asarray(trace.alive)
+    # the filter's own jitter at each step (σ = 0: diag(Σ̃ + Σε) = diag(Σ̃), everything observed)
+    m = np.asarray(inp.mask, np.float32)
+    jitters = np.asarray(
+        jax.vmap(update_jitter)(m * jnp.diagonal(prior.cov + jnp.diag(noise_var), axis1=1, axis2=2), m)
+    )
     lam_over_jitter, missed_seen, missed_predicted = [], [], []
     for t in np.nonzero(alive)[0]:
-        jitter = 10 * eps * np.trace(prior_cov[t]) / dim + np.sqrt(tiny)  # belief._observed_system's
+        jitter = float(jitters[t])
         lam, vec = np.linalg.eigh(prior_cov[t])
         innovation = vec.T @ (obs[t] - prior_mean[t])
         lam_over_jitter.append(lam[0] / jitter)
