@@ -12,6 +12,14 @@ where x_{t−1,i} and x_{t,i} were both observed within one episode, in normaliz
     persistence  mean (s_{t−1,i} − s_t,i)²   what ``fa`` predicts from a value seen last step
     zero         mean s_t,i²                 the normalizer's mean
 
+and, over the components missing at t, the imputations themselves on the same steps:
+
+    belief       mean (μ_t,i − s_t,i)²       BI's posterior mean, what its policy acts on
+    fill         mean (ŝ_t,i − s_t,i)²       ``fa``'s last observed value (0 before any)
+
+(the sweep's imputation MSE compares each method on its own episodes; this compares BI's
+belief with FA's rule on BI's episodes).
+
 A model that is worse than persistence on the deterministic episodes while better on the
 sampled ones was trained on states that evaluation does not visit: its belief is then no
 better an imputation than the last observed value (Ant, CPU sweep of 2026-12-21,
@@ -35,18 +43,19 @@ from bippo_jax.checkpoint import CheckpointError
 from bippo_jax.methods.base import StepInput
 from bippo_jax.rollout import Corruption, env_step, reset
 
-KINDS = ("model", "persistence", "zero")
+KINDS = ("model", "persistence", "zero")  # one-step predictions
+MISSING_KINDS = ("belief", "fill")  # imputations of missing components
 
 
 def _rollout_inputs(env, agent, params, norm, setting: Corruption, key, num_envs: int, steps: int, deterministic: bool):
-    """(the agent's StepInput [T, B, ...], its state before each step [T, B, ...])."""
+    """(the agent's StepInput [T, B, ...], its state before and after each step [T, B, ...])."""
     k_reset, k_steps = jax.random.split(key)
     carry = reset(env, agent, params, k_reset, num_envs, setting)
 
     def step(carry, k):
         before = carry.agent_state
         carry, (transition, _) = env_step(env, agent, params, norm, setting, carry, k, deterministic=deterministic)
-        return carry, (transition.inp, before)
+        return carry, (transition.inp, before, carry.agent_state)
 
     return jax.lax.scan(step, carry, jax.random.split(k_steps, steps))[1]
 
@@ -68,10 +77,31 @@ def _prior_means(agent, params, inputs: StepInput, previous) -> jax.Array:
 prior_means = jax.jit(_prior_means, static_argnums=0)
 
 
-def one_step_errors(inputs: StepInput, prior_mean, groups: dict[str, slice]) -> dict[str, dict[str, float]]:
-    """{group: {kind: mean squared error, "count": scored components}} (see the module doc)."""
+def _mean(values: np.ndarray) -> float:
+    return float(values.mean()) if values.size else float("nan")  # nothing scored: NaN, no warning
+
+
+def fill_adjacent(obs: np.ndarray, mask: np.ndarray, is_first: np.ndarray) -> np.ndarray:
+    """``fa``'s imputation ŝ_t [T, B, D] of recorded (normalized) observations."""
+    filled, last = np.zeros_like(obs), np.zeros_like(obs[0])
+    for t in range(obs.shape[0]):
+        last = np.where(mask[t], obs[t], np.where(is_first[t][:, None], 0.0, last))
+        filled[t] = last
+    return filled
+
+
+def one_step_errors(
+    inputs: StepInput, prior_mean, posterior_mean, groups: dict[str, slice]
+) -> dict[str, dict[str, float]]:
+    """{group: {kind: mean squared error, "count" / "missing_count": scored components}}
+    (see the module doc)."""
     clean, mask, first = (np.asarray(x) for x in (inputs.clean_obs, inputs.mask, inputs.is_first))
-    prior_mean = np.asarray(prior_mean)
+    prior_mean, posterior_mean = np.asarray(prior_mean), np.asarray(posterior_mean)
+    missing = ~mask
+    imputations = {
+        "belief": (posterior_mean - clean) ** 2,
+        "fill": (fill_adjacent(np.asarray(inputs.obs), mask, first) - clean) ** 2,
+    }
     # both observed, and t is not an episode's first step (s_{t−1} then belongs to another episode)
     scored = mask[1:] & mask[:-1] & ~first[1:, :, None]
     now = clean[1:]
@@ -79,8 +109,11 @@ def one_step_errors(inputs: StepInput, prior_mean, groups: dict[str, slice]) -> 
     out = {}
     for name, dims in groups.items():
         chosen = scored[..., dims]
-        out[name] = {kind: float(err[..., dims][chosen].mean()) for kind, err in errors.items()}
+        out[name] = {kind: _mean(err[..., dims][chosen]) for kind, err in errors.items()}
         out[name]["count"] = int(chosen.sum())
+        chosen = missing[..., dims]
+        out[name] |= {kind: _mean(err[..., dims][chosen]) for kind, err in imputations.items()}
+        out[name]["missing_count"] = int(chosen.sum())
     return out
 
 
@@ -130,14 +163,14 @@ def check_program(state_dir: str, groups_text: str, runs: Sequence[int] | None, 
         for which, snap in candidates.items():
             for deterministic in (True, False):
                 key = jax.random.PRNGKey(1000 + i)
-                inputs, previous = rollout_inputs(
+                inputs, previous, posterior = rollout_inputs(
                     protocol.env, protocol.agent, snap.params, snap.norm, setting, key, envs, steps, deterministic
                 )
                 prior = prior_means(protocol.agent, snap.params, inputs, previous)
                 eta, sigma, seed = grid[i]
                 acting = "mean" if deterministic else "sampled"
                 starts = int(np.asarray(inputs.is_first).sum())
-                errors = one_step_errors(inputs, prior, groups)
+                errors = one_step_errors(inputs, prior, posterior.mean, groups)
                 rows.append(
                     dict(run=i, eta=eta, sigma=sigma, seed=seed, params=which, acting=acting)
                     | dict(episode_starts=starts, errors=errors)
@@ -147,11 +180,18 @@ def check_program(state_dir: str, groups_text: str, runs: Sequence[int] | None, 
 
 
 def format_table(result: dict) -> str:
+    """One markdown row per (run, parameters, acting): per group, the one-step errors
+    model / persistence / zero, then the missing components' belief / fill."""
     groups = list(result["rows"][0]["errors"]) if result["rows"] else []
-    header = "| run (η, σ, seed) | params | acting | " + " | ".join(f"{g}: model / persistence / zero" for g in groups)
-    lines = [header + " |", "|---|---|---|" + "---|" * len(groups)]
+    titles = [f"{g}: model / persistence / zero | {g} missing: belief / fill" for g in groups]
+    lines = ["| run (η, σ, seed) | params | acting | " + " | ".join(titles) + " |"]
+    lines.append("|---|---|---|" + "---|---|" * len(groups))
     for r in result["rows"]:
-        cells = [" / ".join(f"{r['errors'][g][k]:.4f}" for k in KINDS) for g in groups]
+        cells = []
+        for g in groups:
+            e = r["errors"][g]
+            cells.append(" / ".join(f"{e[k]:.4f}" for k in KINDS))
+            cells.append(" / ".join(f"{e[k]:.4f}" for k in MISSING_KINDS) if e["missing_count"] else "—")
         setting = f"{r['run']} ({r['eta']:g}, {r['sigma']:g}, {r['seed']})"
         lines.append(f"| {setting} | {r['params']} | {r['acting']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

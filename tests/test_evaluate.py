@@ -245,19 +245,26 @@ def test_protocol_needs_evaluations():
 
 def test_model_check_scores_components_seen_at_two_steps_of_one_episode():
     """experiments.model_check: model (μ̃_t − s_t)², persistence (s_{t−1} − s_t)² and zero s_t²,
-    over components observed at t−1 and t where t does not start an episode."""
+    over components observed at t−1 and t where t does not start an episode; belief
+    (μ_t − s_t)² and FA's fill over the components missing at t."""
     from bippo_jax.methods.base import StepInput
     from experiments.model_check import one_step_errors, parse_groups
 
     clean = np.array([[[1.0, 2.0]], [[2.0, 4.0]], [[4.0, 0.0]], [[5.0, 1.0]]])  # [T=4, B=1, D=2]
-    mask = np.array([[[1, 1]], [[1, 0]], [[1, 1]], [[1, 1]]], bool)
+    mask = np.array([[[1, 1]], [[1, 0]], [[1, 1]], [[1, 0]]], bool)
     is_first = np.array([[False], [False], [False], [True]])
-    prior = clean + 0.5
-    inputs = StepInput(obs=clean, mask=mask, clean_obs=clean, prev_action=None, is_first=is_first, key=None)
-    got = one_step_errors(inputs, prior, parse_groups("a:0:1,b:1:2", 2))
+    prior, posterior = clean + 0.5, clean + 2.0
+    obs = np.where(mask, clean, 0.0)
+    inputs = StepInput(obs=obs, mask=mask, clean_obs=clean, prev_action=None, is_first=is_first, key=None)
+    got = one_step_errors(inputs, prior, posterior, parse_groups("a:0:1,b:1:2", 2))
     # dimension 0 is scored at t = 1, 2 (t = 3 starts an episode); dimension 1 nowhere (missing at t = 1)
-    assert got["a"] == {"model": 0.25, "persistence": (1.0 + 4.0) / 2, "zero": (4.0 + 16.0) / 2, "count": 2}
-    assert got["b"]["count"] == 0
+    want = {"model": 0.25, "persistence": (1.0 + 4.0) / 2, "zero": (4.0 + 16.0) / 2, "count": 2}
+    assert {k: got["a"][k] for k in want} == want
+    assert got["a"]["missing_count"] == 0 and np.isnan(got["a"]["belief"]) and np.isnan(got["a"]["fill"])
+    # dimension 1 is missing at t = 1 (FA carries 2 from t = 0: error 4) and t = 3 (an episode
+    # start: FA fills 0, error 1); the belief is off by 2 at both
+    assert got["b"]["count"] == 0 and got["b"]["missing_count"] == 2
+    assert (got["b"]["belief"], got["b"]["fill"]) == (4.0, (4.0 + 1.0) / 2)
     assert parse_groups("", 3) == {"all": slice(0, 3)}
     for bad in ("vel:13", "vel:3:2", "vel:0:4", "vel:a:2"):
         with pytest.raises(ValueError, match="--groups entry"):
@@ -272,10 +279,11 @@ def test_model_check_predicts_from_the_belief_each_recorded_step_started_from(pr
     _, out = result
     pick = lambda tree: jax.tree.map(lambda x: jnp.asarray(x[0]), tree)  # noqa: E731  # run 0: η = σ = 0
     state = pick(out.state)
-    inputs, previous = rollout_inputs(
+    inputs, previous, posterior = rollout_inputs(
         protocol.env, protocol.agent, state.params, state.norm, state.setting, jax.random.PRNGKey(5), 2, 30, True
     )
-    np.testing.assert_allclose(previous.mean[1:], inputs.obs[:-1], atol=1e-4)
+    np.testing.assert_allclose(posterior.mean, inputs.obs, atol=1e-4)
+    np.testing.assert_array_equal(previous.mean[1:], posterior.mean[:-1])
     prior = np.asarray(prior_means(protocol.agent, state.params, inputs, previous))
     first = np.asarray(inputs.is_first)
     assert first[0].all() and first[1:].any()  # 30 steps hold a reset of the 20-step episodes
