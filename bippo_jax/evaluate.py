@@ -57,13 +57,27 @@ from bippo_jax.train import TrainState, make_trainer, raw_key
 
 
 def execute(
-    env, agent: Agent, params, norm, setting: Corruption, key, num_episodes: int, episode_length: int
+    env,
+    agent: Agent,
+    params,
+    norm,
+    setting: Corruption,
+    key,
+    num_episodes: int,
+    episode_length: int,
+    deterministic: bool = True,
 ) -> EpisodeMetrics:
-    """``num_episodes`` deterministic episodes (one per fresh env, in parallel) under ``setting``,
-    with the belief's calibration when the agent has one. Returns EpisodeMetrics [num_episodes]."""
+    """``num_episodes`` episodes (one per fresh env, in parallel) under ``setting``, with the
+    belief's calibration when the agent has one. Returns EpisodeMetrics [num_episodes].
+
+    ``deterministic`` (the paper's protocol) acts with the policy mean; False samples, as
+    training does. The two visit different states: on Ant the mean action nearly stands
+    still, which the transition model never saw in training (``experiments.model_check``),
+    so imputation is scored on states the model was trained on only when sampling.
+    """
     key = raw_key(key)
     return run_episodes(
-        env, agent, params, norm, setting, key, num_episodes, episode_length, deterministic=True, belief_stats=True
+        env, agent, params, norm, setting, key, num_episodes, episode_length, deterministic, belief_stats=True
     )
 
 
@@ -352,13 +366,18 @@ def evaluate_run(
     seed: int = 0,
     seed_index: int = 0,
     timing: bool = True,
+    actions: str = "mean",
 ) -> list[dict[str, Any]]:
     """Executes a saved run's policy under every (η, σ) of ``etas × sigmas`` (default: its own).
 
     All settings run in one compiled program with the same key (common random numbers:
-    the same initial states; the masks and noise differ only through η and σ). Returns one
-    row per setting: the ``summarize`` fields, and ``episode_s``/``model_s`` if ``timing``.
+    the same initial states; the masks and noise differ only through η and σ). ``actions``:
+    ``mean`` (the policy mean, the paper's protocol) or ``sampled`` (as in training; see
+    ``execute``). Returns one row per setting: the ``summarize`` fields, and
+    ``episode_s``/``model_s`` if ``timing`` (always timed with the mean action).
     """
+    if actions not in ACTIONS:
+        raise ConfigError(f"actions={actions!r}: allowed: {', '.join(ACTIONS)}")
     from bippo_jax.envs import make_env
     from bippo_jax.inference import load_run
 
@@ -373,7 +392,10 @@ def evaluate_run(
 
     def one(eta, sigma):
         setting = with_setting(run.setting, eta, sigma)
-        return execute(env, run.agent, run.params, run.norm, setting, key, num_episodes, config.episode_length)
+        deterministic = actions == "mean"
+        return execute(
+            env, run.agent, run.params, run.norm, setting, key, num_episodes, config.episode_length, deterministic
+        )
 
     grid_eta = jnp.asarray([g[0] for g in grid], jnp.float32)
     grid_sigma = jnp.asarray([g[1] for g in grid], jnp.float32)
@@ -382,6 +404,7 @@ def evaluate_run(
     for i, (eta, sigma) in enumerate(grid):
         row = {"env": config.env, "method": config.method, "mechanism": config.mechanism}
         row.update(train_eta=config.eta, train_sigma=config.sigma, eta=eta, sigma=sigma, episodes=num_episodes)
+        row["actions"] = actions
         row["checkpoint_update"] = run.checkpoint.update
         row.update(summarize(jax.tree.map(lambda x, i=i: x[i], episodes)))
         if timing:
@@ -393,7 +416,7 @@ def evaluate_run(
 
 USAGE = """usage: python -m bippo_jax.evaluate RUN_DIR [key=value ...]
 
-Executes a trained run's policy (the deterministic mean action) for `episodes` episodes
+Executes a trained run's policy (the mean action, or sampled) for `episodes` episodes
 under each test setting eta x sigma, and prints and writes (RUN_DIR/eval.json, or out=)
 the episode reward (mean and std), the imputation MSE, the belief's calibration
 (BI-PPO: NLL per dimension and the fraction of true components inside +-2 std) and the
@@ -405,11 +428,15 @@ keys:
   episodes=10       episodes per setting
   seed=0            the evaluation's PRNG seed
   seed_index=0      which seed of a multi-seed run
-  timing=true       also measure seconds per episode (one env; agent+env and agent alone)
+  actions=mean      mean (the deterministic policy, the paper's protocol) or sampled (as in
+                    training: the states the transition model was trained on)
+  timing=true       also measure seconds per episode (one env; agent+env and agent alone;
+                    always with the mean action)
   out=FILE          where to write the JSON (default RUN_DIR/eval.json)
 """
 
-_KEYS = ("which", "eta", "sigma", "episodes", "seed", "seed_index", "timing", "out")
+_KEYS = ("which", "eta", "sigma", "episodes", "seed", "seed_index", "actions", "timing", "out")
+ACTIONS = ("mean", "sampled")
 
 
 def _floats(key: str, text: str) -> list[float]:
@@ -448,6 +475,9 @@ def parse_args(argv: Sequence[str]) -> tuple[str, dict[str, Any]]:
     if timing not in ("true", "false", "1", "0"):
         raise ConfigError(f"timing={timing!r}: expected true or false")
     kwargs["timing"] = timing in ("true", "1")
+    kwargs["actions"] = overrides.get("actions", "mean")
+    if kwargs["actions"] not in ACTIONS:
+        raise ConfigError(f"actions={kwargs['actions']!r}: allowed: {', '.join(ACTIONS)}")
     return run_dir, kwargs
 
 

@@ -263,6 +263,14 @@ def test_evaluate_cli_executes_a_saved_run_under_test_settings(uninterrupted, tm
     assert corrupted["imputation_mse_mean"] > clean["imputation_mse_mean"]
     assert all(r["episode_s"] > 0 and r["model_s"] > 0 for r in rows)
     assert "| 0.6 | 0 |" in capsys.readouterr().out
+    # sampled actions (as in training), the same key: other states, so another imputation error
+    # (the spring task rewards every step alike, so the reward cannot tell)
+    sampled_out = tmp_path / "sampled.json"
+    args = [uninterrupted, "eta=0.6", "sigma=0", "episodes=2", "seed=1", "actions=sampled", "timing=false"]
+    assert evaluate.main([*args, f"out={sampled_out}"]) == 0
+    (sampled,) = json.loads(sampled_out.read_text())["rows"]
+    assert sampled["actions"] == "sampled" and corrupted["actions"] == "mean"
+    assert sampled["imputation_mse_mean"] != corrupted["imputation_mse_mean"] and "episode_s" not in sampled
 
 
 @pytest.mark.parametrize(
@@ -272,6 +280,7 @@ def test_evaluate_cli_executes_a_saved_run_under_test_settings(uninterrupted, tm
         (["sigma=-1"], "sigma=-1.0: the noise factor must be >= 0"),
         (["episodes=0"], "episodes='0': expected an integer >= 1"),
         (["nope=1"], "unknown key(s) nope; allowed: which"),
+        (["actions=noisy"], "actions='noisy': allowed: mean, sampled"),
         (["which=99"], "checkpoint '99' not found"),
     ],
 )
