@@ -70,7 +70,7 @@ def execute(
     """``num_episodes`` episodes (one per fresh env, in parallel) under ``setting``, with the
     belief's calibration when the agent has one. Returns EpisodeMetrics [num_episodes].
 
-    ``deterministic`` (the paper's protocol) acts with the policy mean; False samples, as
+    ``deterministic`` (the protocol's default) acts with the policy mean; False samples, as
     training does. The two visit different states: on Ant the mean action nearly stands
     still, which the transition model never saw in training (``experiments.model_check``),
     so imputation is scored on states the model was trained on only when sampling.
@@ -372,7 +372,7 @@ def evaluate_run(
 
     All settings run in one compiled program with the same key (common random numbers:
     the same initial states; the masks and noise differ only through η and σ). ``actions``:
-    ``mean`` (the policy mean, the paper's protocol) or ``sampled`` (as in training; see
+    ``mean`` (the policy mean, the protocol's default) or ``sampled`` (as in training; see
     ``execute``). Returns one row per setting: the ``summarize`` fields, and
     ``episode_s``/``model_s`` if ``timing`` (always timed with the mean action).
     """
@@ -428,7 +428,7 @@ keys:
   episodes=10       episodes per setting
   seed=0            the evaluation's PRNG seed
   seed_index=0      which seed of a multi-seed run
-  actions=mean      mean (the deterministic policy, the paper's protocol) or sampled (as in
+  actions=mean      mean (the deterministic policy, the protocol's default) or sampled (as in
                     training: the states the transition model was trained on)
   timing=true       also measure seconds per episode (one env; agent+env and agent alone;
                     always with the mean action)
