@@ -14,8 +14,12 @@ where x_{t−1,i} and x_{t,i} were both observed within one episode, in normaliz
 
 and, over the components missing at t, the imputations themselves on the same steps:
 
+    prior        mean (μ̃_t,i − s_t,i)²       the model's prediction, before x_t's observed part
     belief       mean (μ_t,i − s_t,i)²       BI's posterior mean, what its policy acts on
     fill         mean (ŝ_t,i − s_t,i)²       ``fa``'s last observed value (0 before any)
+
+(prior → belief is what the update's cross-covariance Σ̃_{i,o} does to a missing component:
+μ_i = μ̃_i + Σ̃_{i,o} (Σ̃_{o,o} + Σε)⁻¹ (x_o − μ̃_o)).
 
 (the sweep's imputation MSE compares each method on its own episodes; this compares BI's
 belief with FA's rule on BI's episodes).
@@ -44,7 +48,7 @@ from bippo_jax.methods.base import StepInput
 from bippo_jax.rollout import Corruption, env_step, reset
 
 KINDS = ("model", "persistence", "zero")  # one-step predictions
-MISSING_KINDS = ("belief", "fill")  # imputations of missing components
+MISSING_KINDS = ("prior", "belief", "fill")  # imputations of missing components
 
 
 def _rollout_inputs(env, agent, params, norm, setting: Corruption, key, num_envs: int, steps: int, deterministic: bool):
@@ -99,6 +103,7 @@ def one_step_errors(
     prior_mean, posterior_mean = np.asarray(prior_mean), np.asarray(posterior_mean)
     missing = ~mask
     imputations = {
+        "prior": (prior_mean - clean) ** 2,
         "belief": (posterior_mean - clean) ** 2,
         "fill": (fill_adjacent(np.asarray(inputs.obs), mask, first) - clean) ** 2,
     }
@@ -181,9 +186,9 @@ def check_program(state_dir: str, groups_text: str, runs: Sequence[int] | None, 
 
 def format_table(result: dict) -> str:
     """One markdown row per (run, parameters, acting): per group, the one-step errors
-    model / persistence / zero, then the missing components' belief / fill."""
+    model / persistence / zero, then the missing components' prior / belief / fill."""
     groups = list(result["rows"][0]["errors"]) if result["rows"] else []
-    titles = [f"{g}: model / persistence / zero | {g} missing: belief / fill" for g in groups]
+    titles = [f"{g}: model / persistence / zero | {g} missing: prior / belief / fill" for g in groups]
     lines = ["| run (η, σ, seed) | params | acting | " + " | ".join(titles) + " |"]
     lines.append("|---|---|---|" + "---|---|" * len(groups))
     for r in result["rows"]:

@@ -246,7 +246,7 @@ def test_protocol_needs_evaluations():
 def test_model_check_scores_components_seen_at_two_steps_of_one_episode():
     """experiments.model_check: model (μ̃_t − s_t)², persistence (s_{t−1} − s_t)² and zero s_t²,
     over components observed at t−1 and t where t does not start an episode; belief
-    (μ_t − s_t)² and FA's fill over the components missing at t."""
+    (μ_t − s_t)², the prior's and FA's fill over the components missing at t."""
     from bippo_jax.methods.base import StepInput
     from experiments.model_check import one_step_errors, parse_groups
 
@@ -260,11 +260,11 @@ def test_model_check_scores_components_seen_at_two_steps_of_one_episode():
     # dimension 0 is scored at t = 1, 2 (t = 3 starts an episode); dimension 1 nowhere (missing at t = 1)
     want = {"model": 0.25, "persistence": (1.0 + 4.0) / 2, "zero": (4.0 + 16.0) / 2, "count": 2}
     assert {k: got["a"][k] for k in want} == want
-    assert got["a"]["missing_count"] == 0 and np.isnan(got["a"]["belief"]) and np.isnan(got["a"]["fill"])
+    assert got["a"]["missing_count"] == 0 and all(np.isnan(got["a"][k]) for k in ("prior", "belief", "fill"))
     # dimension 1 is missing at t = 1 (FA carries 2 from t = 0: error 4) and t = 3 (an episode
     # start: FA fills 0, error 1); the belief is off by 2 at both
     assert got["b"]["count"] == 0 and got["b"]["missing_count"] == 2
-    assert (got["b"]["belief"], got["b"]["fill"]) == (4.0, (4.0 + 1.0) / 2)
+    assert (got["b"]["prior"], got["b"]["belief"], got["b"]["fill"]) == (0.25, 4.0, (4.0 + 1.0) / 2)
     assert parse_groups("", 3) == {"all": slice(0, 3)}
     for bad in ("vel:13", "vel:3:2", "vel:0:4", "vel:a:2"):
         with pytest.raises(ValueError, match="--groups entry"):
