@@ -61,7 +61,7 @@ def load(out: str) -> tuple[dict, list[dict]]:
             continue
         with open(path) as f:
             data = json.load(f)
-        if "rows" in data:
+        if {"rows", "curves", "task", "method"} <= data.keys():  # a program's result, not another tool's JSON
             programs.append(data)
     return summary, programs
 
