@@ -15,6 +15,7 @@ where x_{t−1,i} and x_{t,i} were both observed within one episode, in normaliz
 and, over the components missing at t, the imputations themselves on the same steps:
 
     prior        mean (μ̃_t,i − s_t,i)²       the model's prediction, before x_t's observed part
+    prior var    mean Σ̃_t,ii                 the variance the model claims for it (≈ prior if calibrated)
     belief       mean (μ_t,i − s_t,i)²       BI's posterior mean, what its policy acts on
     fill         mean (ŝ_t,i − s_t,i)²       ``fa``'s last observed value (0 before any)
 
@@ -48,7 +49,7 @@ from bippo_jax.methods.base import StepInput
 from bippo_jax.rollout import Corruption, env_step, reset
 
 KINDS = ("model", "persistence", "zero")  # one-step predictions
-MISSING_KINDS = ("prior", "belief", "fill")  # imputations of missing components
+MISSING_KINDS = ("prior", "prior_var", "belief", "fill")  # imputations of missing components
 
 
 def _rollout_inputs(env, agent, params, norm, setting: Corruption, key, num_envs: int, steps: int, deterministic: bool):
@@ -67,18 +68,20 @@ def _rollout_inputs(env, agent, params, norm, setting: Corruption, key, num_envs
 rollout_inputs = jax.jit(_rollout_inputs, static_argnums=(0, 1, 6, 7, 8))
 
 
-def _prior_means(agent, params, inputs: StepInput, previous) -> jax.Array:
-    """μ̃_t [T, B, D] for every recorded step: the filter's prediction from b_{t−1} and a_{t−1}."""
+def _priors(agent, params, inputs: StepInput, previous) -> tuple[jax.Array, jax.Array]:
+    """(μ̃_t, diag Σ̃_t) [T, B, D] for every recorded step: the filter's prediction from b_{t−1}
+    and a_{t−1} (b̃_1 at an episode's first step)."""
     obs_dim = inputs.obs.shape[-1]
     predict, initial = agent.imputer._predict_fn(params["imputer"], obs_dim, agent._first_layer(params))
 
     def one(prev, prev_action, is_first):
-        return predict_prior(predict, initial, prev, prev_action, is_first).mean
+        prior = predict_prior(predict, initial, prev, prev_action, is_first)
+        return prior.mean, jnp.diagonal(prior.cov)
 
     return jax.vmap(jax.vmap(one))(previous, inputs.prev_action, inputs.is_first)
 
 
-prior_means = jax.jit(_prior_means, static_argnums=0)
+priors = jax.jit(_priors, static_argnums=0)
 
 
 def _mean(values: np.ndarray) -> float:
@@ -95,7 +98,7 @@ def fill_adjacent(obs: np.ndarray, mask: np.ndarray, is_first: np.ndarray) -> np
 
 
 def one_step_errors(
-    inputs: StepInput, prior_mean, posterior_mean, groups: dict[str, slice]
+    inputs: StepInput, prior_mean, prior_var, posterior_mean, groups: dict[str, slice]
 ) -> dict[str, dict[str, float]]:
     """{group: {kind: mean squared error, "count" / "missing_count": scored components}}
     (see the module doc)."""
@@ -104,6 +107,7 @@ def one_step_errors(
     missing = ~mask
     imputations = {
         "prior": (prior_mean - clean) ** 2,
+        "prior_var": np.asarray(prior_var),
         "belief": (posterior_mean - clean) ** 2,
         "fill": (fill_adjacent(np.asarray(inputs.obs), mask, first) - clean) ** 2,
     }
@@ -171,11 +175,11 @@ def check_program(state_dir: str, groups_text: str, runs: Sequence[int] | None, 
                 inputs, previous, posterior = rollout_inputs(
                     protocol.env, protocol.agent, snap.params, snap.norm, setting, key, envs, steps, deterministic
                 )
-                prior = prior_means(protocol.agent, snap.params, inputs, previous)
+                prior_mean, prior_var = priors(protocol.agent, snap.params, inputs, previous)
                 eta, sigma, seed = grid[i]
                 acting = "mean" if deterministic else "sampled"
                 starts = int(np.asarray(inputs.is_first).sum())
-                errors = one_step_errors(inputs, prior, posterior.mean, groups)
+                errors = one_step_errors(inputs, prior_mean, prior_var, posterior.mean, groups)
                 rows.append(
                     dict(run=i, eta=eta, sigma=sigma, seed=seed, params=which, acting=acting)
                     | dict(episode_starts=starts, errors=errors)
@@ -186,9 +190,9 @@ def check_program(state_dir: str, groups_text: str, runs: Sequence[int] | None, 
 
 def format_table(result: dict) -> str:
     """One markdown row per (run, parameters, acting): per group, the one-step errors
-    model / persistence / zero, then the missing components' prior / belief / fill."""
+    model / persistence / zero, then the missing components' prior / prior var / belief / fill."""
     groups = list(result["rows"][0]["errors"]) if result["rows"] else []
-    titles = [f"{g}: model / persistence / zero | {g} missing: prior / belief / fill" for g in groups]
+    titles = [f"{g}: model / persistence / zero | {g} missing: prior / prior var / belief / fill" for g in groups]
     lines = ["| run (η, σ, seed) | params | acting | " + " | ".join(titles) + " |"]
     lines.append("|---|---|---|" + "---|---|" * len(groups))
     for r in result["rows"]:

@@ -246,7 +246,7 @@ def test_protocol_needs_evaluations():
 def test_model_check_scores_components_seen_at_two_steps_of_one_episode():
     """experiments.model_check: model (μ̃_t − s_t)², persistence (s_{t−1} − s_t)² and zero s_t²,
     over components observed at t−1 and t where t does not start an episode; belief
-    (μ_t − s_t)², the prior's and FA's fill over the components missing at t."""
+    (μ_t − s_t)², the prior's error and variance, and FA's fill over the components missing at t."""
     from bippo_jax.methods.base import StepInput
     from experiments.model_check import one_step_errors, parse_groups
 
@@ -256,15 +256,17 @@ def test_model_check_scores_components_seen_at_two_steps_of_one_episode():
     prior, posterior = clean + 0.5, clean + 2.0
     obs = np.where(mask, clean, 0.0)
     inputs = StepInput(obs=obs, mask=mask, clean_obs=clean, prev_action=None, is_first=is_first, key=None)
-    got = one_step_errors(inputs, prior, posterior, parse_groups("a:0:1,b:1:2", 2))
+    prior_var = np.full_like(clean, 0.5)
+    got = one_step_errors(inputs, prior, prior_var, posterior, parse_groups("a:0:1,b:1:2", 2))
     # dimension 0 is scored at t = 1, 2 (t = 3 starts an episode); dimension 1 nowhere (missing at t = 1)
     want = {"model": 0.25, "persistence": (1.0 + 4.0) / 2, "zero": (4.0 + 16.0) / 2, "count": 2}
     assert {k: got["a"][k] for k in want} == want
-    assert got["a"]["missing_count"] == 0 and all(np.isnan(got["a"][k]) for k in ("prior", "belief", "fill"))
+    missing_kinds = ("prior", "prior_var", "belief", "fill")
+    assert got["a"]["missing_count"] == 0 and all(np.isnan(got["a"][k]) for k in missing_kinds)
     # dimension 1 is missing at t = 1 (FA carries 2 from t = 0: error 4) and t = 3 (an episode
     # start: FA fills 0, error 1); the belief is off by 2 at both
     assert got["b"]["count"] == 0 and got["b"]["missing_count"] == 2
-    assert (got["b"]["prior"], got["b"]["belief"], got["b"]["fill"]) == (0.25, 4.0, (4.0 + 1.0) / 2)
+    assert [got["b"][k] for k in missing_kinds] == [0.25, 0.5, 4.0, (4.0 + 1.0) / 2]
     assert parse_groups("", 3) == {"all": slice(0, 3)}
     for bad in ("vel:13", "vel:3:2", "vel:0:4", "vel:a:2"):
         with pytest.raises(ValueError, match="--groups entry"):
@@ -274,7 +276,7 @@ def test_model_check_scores_components_seen_at_two_steps_of_one_episode():
 def test_model_check_predicts_from_the_belief_each_recorded_step_started_from(protocol, result):
     """The state recorded before step t is b_{t−1}: noiseless and nothing missing, b_t's mean is x_t;
     the prior at an episode's first step is the learned b̃_1."""
-    from experiments.model_check import prior_means, rollout_inputs
+    from experiments.model_check import priors, rollout_inputs
 
     _, out = result
     pick = lambda tree: jax.tree.map(lambda x: jnp.asarray(x[0]), tree)  # noqa: E731  # run 0: η = σ = 0
@@ -284,9 +286,18 @@ def test_model_check_predicts_from_the_belief_each_recorded_step_started_from(pr
     )
     np.testing.assert_allclose(posterior.mean, inputs.obs, atol=1e-4)
     np.testing.assert_array_equal(previous.mean[1:], posterior.mean[:-1])
-    prior = np.asarray(prior_means(protocol.agent, state.params, inputs, previous))
+    prior, prior_var = map(np.asarray, priors(protocol.agent, state.params, inputs, previous))
     first = np.asarray(inputs.is_first)
     assert first[0].all() and first[1:].any()  # 30 steps hold a reset of the 20-step episodes
     initial_mean = np.asarray(state.params["imputer"]["initial"]["params"]["mean"])
     np.testing.assert_allclose(prior[first], np.broadcast_to(initial_mean, prior[first].shape), atol=1e-6)
     assert not np.allclose(prior[~first], np.asarray(previous.mean)[~first], atol=1e-4)  # the model moved them
+    initial_var = np.diagonal(
+        np.asarray(
+            protocol.agent.imputer._predict_fn(
+                state.params["imputer"], prior.shape[-1], protocol.agent._first_layer(state.params)
+            )[1].cov
+        )
+    )
+    np.testing.assert_allclose(prior_var[first], np.broadcast_to(initial_var, prior_var[first].shape), rtol=1e-5)
+    assert (prior_var > 0).all()
