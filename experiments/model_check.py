@@ -46,6 +46,7 @@ import numpy as np
 from bippo_jax.belief import predict_prior
 from bippo_jax.checkpoint import CheckpointError
 from bippo_jax.methods.base import StepInput
+from bippo_jax.methods.fill_adjacent import FillAdjacentImputer
 from bippo_jax.rollout import Corruption, env_step, reset
 
 KINDS = ("model", "persistence", "zero")  # one-step predictions
@@ -88,13 +89,18 @@ def _mean(values: np.ndarray) -> float:
     return float(values.mean()) if values.size else float("nan")  # nothing scored: NaN, no warning
 
 
-def fill_adjacent(obs: np.ndarray, mask: np.ndarray, is_first: np.ndarray) -> np.ndarray:
-    """``fa``'s imputation ŝ_t [T, B, D] of recorded (normalized) observations."""
-    filled, last = np.zeros_like(obs), np.zeros_like(obs[0])
-    for t in range(obs.shape[0]):
-        last = np.where(mask[t], obs[t], np.where(is_first[t][:, None], 0.0, last))
-        filled[t] = last
-    return filled
+def fill_adjacent(inputs: StepInput) -> np.ndarray:
+    """``fa``'s imputation ŝ_t [T, B, D] of recorded (normalized) inputs: its own step, scanned."""
+    imputer = FillAdjacentImputer()
+    step = jax.vmap(imputer.step, in_axes=(None, 0, 0, None, None))
+
+    def one(state, inp):
+        state, _ = step({}, state, inp, None, None)
+        return state, state
+
+    fields = dict(obs=inputs.obs, mask=inputs.mask, is_first=inputs.is_first)
+    seen = StepInput(clean_obs=None, prev_action=None, key=None, **fields)  # all fa reads
+    return np.asarray(jax.lax.scan(one, jnp.zeros(inputs.obs.shape[1:]), seen)[1])
 
 
 def one_step_errors(
@@ -109,7 +115,7 @@ def one_step_errors(
         "prior": (prior_mean - clean) ** 2,
         "prior_var": np.asarray(prior_var),
         "belief": (posterior_mean - clean) ** 2,
-        "fill": (fill_adjacent(np.asarray(inputs.obs), mask, first) - clean) ** 2,
+        "fill": (fill_adjacent(inputs) - clean) ** 2,
     }
     # both observed, and t is not an episode's first step (s_{t−1} then belongs to another episode)
     scored = mask[1:] & mask[:-1] & ~first[1:, :, None]
