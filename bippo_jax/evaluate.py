@@ -475,9 +475,7 @@ def parse_args(argv: Sequence[str]) -> tuple[str, dict[str, Any]]:
     if timing not in ("true", "false", "1", "0"):
         raise ConfigError(f"timing={timing!r}: expected true or false")
     kwargs["timing"] = timing in ("true", "1")
-    kwargs["actions"] = overrides.get("actions", "mean")
-    if kwargs["actions"] not in ACTIONS:
-        raise ConfigError(f"actions={kwargs['actions']!r}: allowed: {', '.join(ACTIONS)}")
+    kwargs["actions"] = overrides.get("actions", "mean")  # checked by evaluate_run, before it loads anything
     return run_dir, kwargs
 
 
