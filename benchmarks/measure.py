@@ -90,21 +90,30 @@ TINY_SIZES = Sizes(
 )
 
 
-def time_compiled(fn: Callable, *args, min_seconds: float = 1.0, max_calls: int = 3) -> tuple[Any, float, float]:
-    """(output, compile seconds, median seconds per call of the compiled program).
+def time_compiled(
+    fn: Callable, *args, min_seconds: float = 1.0, max_calls: int = 3
+) -> tuple[Any, float, float, float]:
+    """(output, compile seconds, median seconds per call, first call's seconds).
 
-    Calls again while the calls so far took less than ``min_seconds`` in all (short
-    programs are timed over up to ``max_calls`` calls; long ones once).
+    The compiled program is called once untimed first: a first call also pays for loading
+    the executable and the device's first allocations and clocks (on an H200 it took
+    1.16-1.21 s where later calls of the oracle's train_fn took 1.00 s), and Brax's row is
+    timed on an epoch after two warm-up epochs. Then it is called again while the timed
+    calls took less than ``min_seconds`` in all (short programs: the median of up to
+    ``max_calls`` calls; long ones once).
     """
     start = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    first_call_s = time.perf_counter() - start
     durations: list[float] = []
     while not durations or (sum(durations) < min_seconds and len(durations) < max_calls):
         start = time.perf_counter()
         out = jax.block_until_ready(compiled(*args))
         durations.append(time.perf_counter() - start)
-    return out, compile_s, statistics.median(durations)
+    return out, compile_s, statistics.median(durations), first_call_s
 
 
 def make_row(name, kind, env, num_envs, obs_dim, env_steps, compile_s, run_s, num_seeds=1, **extra) -> dict:
@@ -217,9 +226,12 @@ def measure_ceiling(sizes: Sizes, env_name: str, num_envs: int, corrupt: bool) -
         (state, obs), _ = jax.lax.scan(step, init, jax.random.split(k_steps, sizes.steps))
         return jnp.sum(state.obs) + jnp.sum(obs)
 
-    _, compile_s, run_s = time_compiled(run, jax.random.PRNGKey(0))
+    _, compile_s, run_s, first_call_s = time_compiled(run, jax.random.PRNGKey(0))
     name = "ceiling+corruption" if corrupt else "ceiling"
-    return make_row(name, "ceiling", env_name, num_envs, obs_dim, sizes.steps * num_envs, compile_s, run_s)
+    return make_row(
+        name, "ceiling", env_name, num_envs, obs_dim, sizes.steps * num_envs, compile_s, run_s,
+        first_call_s=first_call_s,
+    )  # fmt: skip
 
 
 def measure_trainer(sizes: Sizes, method: str, env_name: str, num_envs: int, num_seeds: int = 1) -> dict:
@@ -229,13 +241,13 @@ def measure_trainer(sizes: Sizes, method: str, env_name: str, num_envs: int, num
     make_s = time.perf_counter() - start
     key = jax.random.PRNGKey(config.seed)
     fn, arg = (train_fn, key) if num_seeds == 1 else (jax.vmap(train_fn), jax.random.split(key, num_seeds))
-    (_, metrics), compile_s, run_s = time_compiled(fn, arg, max_calls=1)
+    (_, metrics), compile_s, run_s, first_call_s = time_compiled(fn, arg, max_calls=1)
     finite = bool(all(np.all(np.isfinite(np.asarray(v))) for v in metrics.values()))
     steps = num_seeds * config.num_updates * config.steps_per_update
     obs_dim, _ = env_dims(env_name, config.episode_length)
     return make_row(
         method, "trainer", env_name, num_envs, obs_dim, steps, compile_s, run_s, num_seeds, finite=finite,
-        make_train_s=make_s, config=config.to_dict(),
+        make_train_s=make_s, first_call_s=first_call_s, config=config.to_dict(),
     )  # fmt: skip
 
 
@@ -334,8 +346,8 @@ def measure_filter(config: Config, obs_dim: int, action_dim: int, env_label: str
     k_rollout, k_update = jax.random.split(jax.random.PRNGKey(1))
     rollout_inputs = _random_inputs(k_rollout, (unroll, num_envs), obs_dim, action_dim)
     update_inputs = _random_inputs(k_update, (config.num_minibatches, minibatch, config.seq_len), obs_dim, action_dim)
-    _, compile_r, run_r = time_compiled(rollout_filter, params, rollout_inputs)
-    _, compile_u, run_u = time_compiled(update_filter, params, update_inputs)
+    _, compile_r, run_r, _ = time_compiled(rollout_filter, params, rollout_inputs)
+    _, compile_u, run_u, _ = time_compiled(update_filter, params, update_inputs)
     layout = dict(
         num_envs=num_envs,
         unroll_length=unroll,

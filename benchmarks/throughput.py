@@ -18,8 +18,9 @@ with JAX's persistent compilation cache in a fresh folder of this process unless
   compile_s estimated from those two (``benchmarks/brax_ppo.py``).
 - ``ppo``, ``zero``, ``fa``, ``ei``, ``dr``, ``bi``: our ``make_train(config)`` train_fn
   (gpu preset at the same sample layout as Brax: steps per update, minibatches, 4 epochs;
-  MAR η = 0.3, σ = 1 for every method; no evaluation), compiled ahead of time; one call =
-  initialization + ``--updates`` updates; steps/s = their env steps / the call's wall time.
+  MAR η = 0.3, σ = 1 for every method; no evaluation), compiled ahead of time and called
+  once untimed (``first_call_s``); one call = initialization + ``--updates`` updates;
+  steps/s = their env steps / the next call's wall time.
   With seeds > 1 the train_fn is vmapped over seeds and steps/s is the aggregate.
 - ``bi_filter_rollout`` / ``bi_filter_update``: BI-PPO's imputer alone (transition network,
   learned b̃_1, masked Kalman update, log-likelihood, Σ features) on random inputs of the

@@ -47,6 +47,8 @@ def test_every_row_is_measured_with_positive_finite_numbers(result):
         for key in ("steps_per_s", "compile_s", "run_s", "env_steps"):
             assert math.isfinite(r[key]) and r[key] > 0, (r["name"], key, r[key])
         assert r["ratio_to_brax"] is None  # no Brax row in this run
+        if r["kind"] in ("ceiling", "trainer"):  # timed after an untimed first call
+            assert math.isfinite(r["first_call_s"]) and r["first_call_s"] > 0, r["name"]
     assert rows["ceiling"]["ratio_to_ceiling"] == 1.0
     for name in ("ceiling+corruption", "ppo", "bi"):
         ratio = rows[name]["ratio_to_ceiling"]
@@ -60,6 +62,26 @@ def test_bi_reports_its_filter_share(result):
     (bi,) = [r for r in result["rows"] if r["name"] == "bi"]
     assert 0 < bi["filter_share"] and math.isfinite(bi["filter_share"])
     assert bi["filter_share_ref"] == "ppo" and bi["filter_share_vs_ref"] < 1
+
+
+def test_programs_are_timed_after_one_untimed_call():
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks import measure
+
+    calls = []
+
+    def program(x):
+        jax.debug.callback(lambda _: calls.append(1), x)
+        return x + 1
+
+    out, compile_s, run_s, first_call_s = measure.time_compiled(program, jnp.zeros(()), min_seconds=0.0)
+    assert len(calls) == 2 and float(out) == 1.0  # the warm-up call, then one timed call
+    assert compile_s > 0 and run_s > 0 and first_call_s > 0
+    calls.clear()
+    measure.time_compiled(program, jnp.zeros(()), min_seconds=60.0, max_calls=3)
+    assert len(calls) == 1 + 3  # short programs: the median of max_calls timed calls
 
 
 def test_filter_share_of_a_model_epochs_row_counts_its_refiltered_epochs():
