@@ -90,17 +90,16 @@ TINY_SIZES = Sizes(
 )
 
 
-def time_compiled(
-    fn: Callable, *args, min_seconds: float = 1.0, max_calls: int = 3
-) -> tuple[Any, float, float, float]:
+def time_compiled(fn: Callable, *args, min_seconds: float = 1.0, max_calls: int = 3) -> tuple[Any, float, float, float]:
     """(output, compile seconds, median seconds per call, first call's seconds).
 
-    The compiled program is called once untimed first: a first call also pays for loading
-    the executable and the device's first allocations and clocks (on an H200 it took
-    1.16-1.21 s where later calls of the oracle's train_fn took 1.00 s), and Brax's row is
-    timed on an epoch after two warm-up epochs. Then it is called again while the timed
-    calls took less than ``min_seconds`` in all (short programs: the median of up to
-    ``max_calls`` calls; long ones once).
+    The compiled program is called once untimed first, as Brax's row is timed on an epoch
+    after two warm-up epochs: a first call can also pay for loading the executable and the
+    device's first allocations (on an H200 the oracle's train_fn, timed on its first call,
+    took 1.16-1.21 s as its process's first program and 1.00 s after Brax's program had run
+    in the same process; benchmarks/results/headline-h200-2026-12-21). Then it is called
+    again while the timed calls took less than ``min_seconds`` in all (short programs: the
+    median of up to ``max_calls`` calls; long ones once).
     """
     start = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
