@@ -22,7 +22,8 @@ Prints the share of device time per scope path and the top kernels, and writes
 ``profile_summary.json`` (plus the trace itself, ``perfetto_trace.json.gz``, when under
 ``--max-trace-mb``) into ``--out``. Device time is the sum of event durations on the
 device's compute streams, so concurrent kernels count twice; the wall time of the call is
-printed next to it.
+printed next to it, and so is the device's idle time within the traced span (the gaps
+between the union of those events: where wall time goes that no kernel accounts for).
 """
 
 from __future__ import annotations
@@ -108,6 +109,42 @@ def _lookup(names: dict[str, str], event: dict) -> str | None:
     return None
 
 
+def idle_time(intervals: list[tuple[float, float]], long_gap_us: float = 100.0) -> dict:
+    """How much of the traced span the device sat idle: the union of the events' [start, end)
+    intervals (µs) is its busy time; span = last end − first start; idle = span − busy.
+
+    Two programs whose device time is equal differ in wall time by these gaps: kernel
+    launches, a while loop's trip to the host for its predicate, host-side work between
+    programs. ``long_gaps`` counts the gaps of at least ``long_gap_us`` (host syncs, not
+    launches) and ``long_gap_us_total`` sums them.
+    """
+    if not intervals:
+        return {"span_us": 0.0, "busy_us": 0.0, "idle_us": 0.0, "gaps": 0, "long_gaps": 0, "long_gap_us_total": 0.0}
+    busy, gaps, long_gaps, long_total = 0.0, 0, 0, 0.0
+    ordered = sorted(intervals)
+    start, end = ordered[0]
+    for lo, hi in ordered[1:]:
+        if lo > end:  # a gap: close the busy stretch
+            busy += end - start
+            gaps += 1
+            if lo - end >= long_gap_us:
+                long_gaps += 1
+                long_total += lo - end
+            start, end = lo, hi
+        else:
+            end = max(end, hi)
+    busy += end - start
+    span = max(hi for _, hi in ordered) - ordered[0][0]
+    return {
+        "span_us": span,
+        "busy_us": busy,
+        "idle_us": span - busy,
+        "gaps": gaps,
+        "long_gaps": long_gaps,
+        "long_gap_us_total": long_total,
+    }
+
+
 def summarize(events: list[dict], thread: dict[tuple, str], names: dict[str, str]) -> dict:
     """Device time per scope path and per kernel, over the finest lines of the trace.
 
@@ -127,9 +164,11 @@ def summarize(events: list[dict], thread: dict[tuple, str], names: dict[str, str
     kernels: collections.Counter = collections.Counter()
     kernel_scope = {}
     attributed = 0
+    intervals = []
     for e in events:
         if thread.get((e["pid"], e.get("tid")), "?") not in keep:
             continue
+        intervals.append((float(e.get("ts", 0.0)), float(e.get("ts", 0.0)) + float(e.get("dur", 0.0))))
         op_name = _lookup(names, e)
         attributed += op_name is not None
         in_graph = str((e.get("args") or {}).get("hlo_op", "")).startswith("command_buffer")
@@ -144,6 +183,7 @@ def summarize(events: list[dict], thread: dict[tuple, str], names: dict[str, str
         "threads_counted": sorted(keep),
         "events_attributed": attributed,
         "device_us": total,
+        **idle_time(intervals),
         "scopes": [{"scope": s, "us": us, "share": us / total} for s, us in scopes.most_common()],
         "kernels": [
             {"kernel": k, "us": us, "share": us / total, "scope": kernel_scope[k]} for k, us in kernels.most_common(40)
@@ -260,6 +300,11 @@ def main(argv=None) -> None:
     print(
         f"device time {summary['device_us'] / 1e6:.3f} s ({result['device_us_per_env_step'] * 1e3:.1f} ns per env "
         f"step) over {', '.join(summary['threads_counted'])}; events per line: {summary['threads']}"
+    )
+    print(
+        f"traced span {summary['span_us'] / 1e6:.3f} s: device busy {summary['busy_us'] / 1e6:.3f} s, idle "
+        f"{summary['idle_us'] / 1e6:.3f} s in {summary['gaps']:,} gaps ({summary['long_gaps']:,} of >= 100 us: "
+        f"{summary['long_gap_us_total'] / 1e6:.3f} s)"
     )
     print("| scope | device s | share |\n|---|---|---|")
     for row in summary["scopes"][:20]:

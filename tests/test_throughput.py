@@ -209,6 +209,19 @@ def test_profile_attributes_device_time_to_the_librarys_scopes():
         "minibatch_loss/refilter_scan/kalman_update": 0.3,
         "rollout/env_step": 0.2,
     }
+    assert summary["span_us"] == 50.0 and summary["idle_us"] == 0.0  # all three start at 0
+
+
+def test_profile_counts_the_devices_idle_gaps():
+    """Busy time is the union of the events' intervals (overlaps count once), idle time the
+    rest of the span, and gaps of >= 100 us are counted apart."""
+    from benchmarks import profile_trainer
+
+    idle = profile_trainer.idle_time([(0.0, 10.0), (5.0, 20.0), (30.0, 40.0), (240.0, 250.0), (250.0, 260.0)])
+    assert idle["span_us"] == 260.0 and idle["busy_us"] == 20.0 + 10.0 + 20.0
+    assert idle["idle_us"] == 10.0 + 200.0 and idle["gaps"] == 2
+    assert idle["long_gaps"] == 1 and idle["long_gap_us_total"] == 200.0
+    assert profile_trainer.idle_time([])["busy_us"] == 0.0
 
 
 def test_suites_measure_the_sweep_methods_and_any_bi_row_brings_the_filter_rows():
