@@ -107,6 +107,10 @@ class ProtocolResult(NamedTuple):
     eval_updates: jax.Array  # [E] int32, the update each evaluation followed
     best: Snapshot
     episodes: EpisodeMetrics  # the best parameters executed: [num_episodes] each
+    # The same parameters executed with sampled actions, [sampled_episodes] each (None unless
+    # asked): the states training visits, where a learned model's imputation is scored on
+    # what it trained on (with the mean action an agent may visit states it never saw).
+    sampled_episodes: EpisodeMetrics | None = None
 
 
 def _keep_better(best: Snapshot, candidate: Snapshot) -> Snapshot:
@@ -153,7 +157,10 @@ class Protocol(NamedTuple):
 
 
 def make_protocol(
-    config: Config, num_episodes: int = 10, progress_fn: Callable[[dict[str, Any]], None] | None = None
+    config: Config,
+    num_episodes: int = 10,
+    progress_fn: Callable[[dict[str, Any]], None] | None = None,
+    sampled_episodes: int = 0,
 ) -> Protocol:
     """``Protocol.run(key, eta=None, sigma=None) -> ProtocolResult``, one jitted program.
 
@@ -162,7 +169,8 @@ def make_protocol(
     eta, sigma)``: evaluations draw from their own keys). After every chunk the parameters
     are evaluated as the trainer would (``num_eval_envs`` episodes, ``deterministic_eval``)
     and kept, with their normalizer, if they scored best so far; the best are then executed
-    for ``num_episodes`` deterministic episodes under the training setting.
+    for ``num_episodes`` deterministic episodes under the training setting (and, with
+    ``sampled_episodes`` > 0, for that many more with sampled actions, from their own key).
 
     The evaluation is unconditional rather than a ``lax.cond`` inside the update: under
     ``vmap`` (seeds, settings) a cond on the batched update counter becomes a select that
@@ -175,6 +183,8 @@ def make_protocol(
         )
     if not isinstance(num_episodes, int) or num_episodes <= 0:
         raise ConfigError(f"episodes={num_episodes!r}: must be a positive integer")
+    if not isinstance(sampled_episodes, int) or isinstance(sampled_episodes, bool) or sampled_episodes < 0:
+        raise ConfigError(f"sampled_episodes={sampled_episodes!r}: must be an integer >= 0 (0: none)")
     trainer = make_trainer(dataclasses.replace(config, eval_every=0), progress_fn)
     env, agent = trainer.env, trainer.agent
     every = config.eval_every
@@ -219,17 +229,16 @@ def make_protocol(
         metrics = {k: v.reshape((num_chunks * every,))[: config.num_updates] for k, v in records.metrics.items()}
         scores, updates = records.eval_return, records.eval_update
         k_execute = jax.random.fold_in(key, 1)
-        episodes = execute(
-            env,
-            agent,
-            carry.best.params,
-            carry.best.norm,
-            carry.state.setting,
-            k_execute,
-            num_episodes,
-            config.episode_length,
-        )
-        return ProtocolResult(carry.state, metrics, scores, updates, carry.best, episodes)
+        best, setting = carry.best, carry.state.setting
+        episodes = execute(env, agent, best.params, best.norm, setting, k_execute, num_episodes, config.episode_length)
+        sampled = None
+        if sampled_episodes:
+            k_sampled = jax.random.fold_in(key, 3)
+            sampled = execute(
+                env, agent, best.params, best.norm, setting, k_sampled, sampled_episodes, config.episode_length,
+                deterministic=False,
+            )  # fmt: skip
+        return ProtocolResult(carry.state, metrics, scores, updates, best, episodes, sampled)
 
     def protocol_fn(key: jax.Array, eta=None, sigma=None) -> ProtocolResult:
         key = raw_key(key)

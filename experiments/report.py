@@ -249,6 +249,13 @@ def write_all(out: str) -> None:
         mse = os.path.join(out, f"figB1_{task}.png")
         if bar_figure(rows, task, "imputation_mse_mean", "imputation_mse_std", "imputation MSE (normalized)", mse):
             figures.append(f"figB1_{task}.png")
+        sampled = [r for r in rows if "sampled_imputation_mse_mean" in r]  # --sampled-episodes
+        label = "imputation MSE, sampled actions (normalized)"
+        mse = os.path.join(out, f"figB1_sampled_{task}.png")
+        if sampled and bar_figure(
+            sampled, task, "sampled_imputation_mse_mean", "sampled_imputation_mse_std", label, mse
+        ):
+            figures.append(f"figB1_sampled_{task}.png")
         bi = next((p for p in programs if p["task"] == task and p["method"] == "bi"), None)
         npz = os.path.join(out, f"{task}_bi_episode.npz")
         if (

@@ -162,6 +162,7 @@ def run_program(
     deadline: float | None = None,
     timing_turn=None,
     trained: Callable[[], None] = lambda: None,
+    sampled_episodes: int = 0,
 ) -> bool:
     """Trains and evaluates one (task, method) grid, one chunk of ``eval_every`` updates at a
     time (``experiments.resumable``); ``turn()`` wraps the device work, ``timing_turn()``
@@ -170,8 +171,10 @@ def run_program(
     is called as soon as the grid is done (the result without timings), then again with the
     execution time and the BI episode trace, so a time limit that cuts the second phase keeps
     the first. With ``state_dir`` the grid's state is saved after every chunk and resumed
-    from; past ``deadline`` (a ``time.time()``) no chunk is started. Returns False if it
-    paused before the end."""
+    from; past ``deadline`` (a ``time.time()``) no chunk is started. With ``sampled_episodes``
+    the best parameters are also executed that many episodes with sampled actions, and each
+    row gains their summary as ``sampled_*`` columns. Returns False if it paused before the
+    end."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -181,9 +184,11 @@ def run_program(
     from experiments import resumable
 
     config = make_config(overrides)
-    protocol = make_protocol(config, num_episodes)
+    protocol = make_protocol(config, num_episodes, sampled_episodes=sampled_episodes)
     grid, (keys, etas, sigmas) = grid_inputs(config.seed, settings, num_seeds)
     identity = dict(name=name, overrides=overrides, settings=settings, num_seeds=num_seeds, num_episodes=num_episodes)
+    if sampled_episodes:  # only then, so that states saved before the option still resume
+        identity["sampled_episodes"] = sampled_episodes
     outcome = resumable.run_grid(
         protocol,
         keys,
@@ -213,6 +218,9 @@ def run_program(
             **summarize(episodes),
             steps_per_s_per_run=steps_per_run / run_s,
         )
+        if result.sampled_episodes is not None:
+            sampled = jax.tree.map(lambda x, i=i: x[i], result.sampled_episodes)
+            row.update({f"sampled_{k}": v for k, v in summarize(sampled).items()})
         row["finite"] = run_is_finite(result.eval_returns[i], row)
         if not row["finite"]:
             print(f"[{name}] WARNING: η={eta:g} σ={sigma:g} seed {seed}: a non-finite result ({row})", flush=True)
@@ -318,6 +326,7 @@ def worker(args: argparse.Namespace) -> None:
             deadline=args.deadline,
             timing_turn=timing_turn,
             trained=trained,
+            sampled_episodes=spec.get("sampled_episodes", 0),
         )
     finally:  # a worker that failed must not keep the others' timings waiting
         trained()
@@ -367,6 +376,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--steps", type=int, default=None, help="env steps per run (default: the layout's, 2M)")
     parser.add_argument("--episodes", type=int, default=10, help="episodes the best parameters are executed for")
+    parser.add_argument(
+        "--sampled-episodes",
+        type=int,
+        default=0,
+        help="also execute the best parameters this many episodes with sampled actions (sampled_* columns, "
+        "figB1_sampled_<task>.png): imputation on the states training visits (default 0: none)",
+    )
     parser.add_argument("--no-clean", action="store_true", help="skip the clean setting (Table 1)")
     parser.add_argument("--layout", choices=sorted(LAYOUTS), default="gpu")
     parser.add_argument("--tiny", action="store_true", help="--layout tiny --tasks inverted_pendulum --seeds 1")
@@ -471,6 +487,8 @@ def plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[dict
         parser.error(f"--etas/--sigmas: {e}")
     if args.seeds <= 0 or args.episodes <= 0:
         parser.error("--seeds and --episodes must be positive")
+    if args.sampled_episodes < 0:
+        parser.error(f"--sampled-episodes {args.sampled_episodes}: must be >= 0 (0: none)")
     extra = parse_overrides(args.set)
     specs = []
     for task, method in itertools.product(tasks, methods):
@@ -489,6 +507,7 @@ def plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[dict
                 num_seeds=args.seeds,
                 num_episodes=args.episodes,
             )
+            | ({"sampled_episodes": args.sampled_episodes} if args.sampled_episodes else {})
         )
     return specs
 

@@ -23,6 +23,7 @@ from bippo_jax.train import make_train, make_trainer
 
 ETAS, SIGMAS = (0.0, 0.5), (0.0, 1.0)
 NUM_EPISODES = 3
+NUM_SAMPLED = 2  # the protocol's episodes with sampled actions
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +49,7 @@ def config():
 
 @pytest.fixture(scope="module")
 def protocol(config):
-    return make_protocol(config, NUM_EPISODES)
+    return make_protocol(config, NUM_EPISODES, sampled_episodes=NUM_SAMPLED)
 
 
 @pytest.fixture(scope="module")
@@ -128,6 +129,23 @@ def test_the_executed_episodes_are_those_of_the_kept_parameters(protocol, config
     )
     for name in again._fields:
         np.testing.assert_allclose(getattr(out.episodes, name)[i], np.asarray(getattr(again, name)), rtol=1e-5)
+
+
+def test_the_sampled_episodes_execute_the_kept_parameters_with_sampled_actions(protocol, config, result):
+    """``sampled_episodes``: the same best parameters and setting, acting with sampled
+    actions from their own key, so their episodes are not the mean action's."""
+    keys, out = result
+    assert out.sampled_episodes.reward.shape == (len(ETAS), NUM_SAMPLED)
+    i = 1
+    best = jax.tree.map(lambda x: jnp.asarray(x[i]), out.best)
+    setting = jax.tree.map(lambda x: jnp.asarray(x[i]), out.state.setting)
+    args = (protocol.env, protocol.agent, best.params, best.norm, setting)
+    again = execute(*args, jax.random.fold_in(keys[i], 3), NUM_SAMPLED, config.episode_length, deterministic=False)
+    for name in again._fields:
+        np.testing.assert_allclose(getattr(out.sampled_episodes, name)[i], np.asarray(getattr(again, name)), rtol=1e-5)
+    mean_action = execute(*args, jax.random.fold_in(keys[i], 3), NUM_SAMPLED, config.episode_length)
+    # every episode here lasts its 20 steps, so the rewards tie; the states visited differ
+    assert not np.allclose(np.asarray(mean_action.imputation_mse), out.sampled_episodes.imputation_mse[i])
 
 
 def test_clean_beliefs_are_exact_and_corrupted_ones_are_scored(result):
@@ -241,6 +259,9 @@ def test_protocol_needs_evaluations():
         make_protocol(make_config({"eval_every": 0}))
     with pytest.raises(ConfigError, match="episodes=0"):
         make_protocol(make_config({"eval_every": 2}), num_episodes=0)
+    for bad in (-1, True, 1.5):
+        with pytest.raises(ConfigError, match="sampled_episodes="):
+            make_protocol(make_config({"eval_every": 2}), sampled_episodes=bad)
 
 
 def test_model_check_scores_components_seen_at_two_steps_of_one_episode():

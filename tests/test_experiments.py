@@ -114,6 +114,8 @@ def test_sweep_settings_and_plan_validate_before_compiling():
         sweep.main(["--tasks", "humanoid", "--out", "/nonexistent/never-created"])
     with pytest.raises(SystemExit):
         sweep.main(["--exclusive", "--exclusive-timing", "--out", "/nonexistent/never-created"])
+    with pytest.raises(SystemExit):
+        sweep.main(["--sampled-episodes", "-1", "--out", "/nonexistent/never-created"])
     for layout in sweep.LAYOUTS:
         for method in ("bi", "dr", "ppo"):
             make_config(sweep.program_overrides(layout, "hopper", method, None, {}))
@@ -206,6 +208,26 @@ def test_report_writes_tables_and_figures_from_program_results(tmp_path):
     assert "| hopper | bi > fa | 30.0 vs 20.0 | yes |" in text
     assert "| hopper | bi | 0.3 | 1 | 0.500 | 0.100 |" in text and "| hopper | fa | 0.3 | 1 | — (not measured)" in text
     assert "NOT FINITE" not in text
+    assert not (tmp_path / "figB1_sampled_hopper.png").exists()  # no --sampled-episodes
+
+
+def test_report_draws_the_sampled_imputation_figure_where_a_program_has_sampled_episodes(tmp_path):
+    """Programs run with ``--sampled-episodes`` carry ``sampled_*`` columns; one run
+    without them (an older program in the same folder) leaves its cells empty."""
+    import csv
+
+    from experiments import report
+
+    sampled = dict(sampled_imputation_mse_mean=0.5, sampled_imputation_mse_std=0.1)
+    bi = [_row("hopper", "bi", e, 1.0, 0, 30.0) | sampled for e in (0.0, 0.3)]
+    _write_program(tmp_path, "hopper", "bi", bi)
+    _write_program(tmp_path, "hopper", "fa", [_row("hopper", "fa", e, 1.0, 0, 20.0) for e in (0.0, 0.3)])
+    report.write_all(str(tmp_path))
+    assert (tmp_path / "figB1_sampled_hopper.png").stat().st_size > 0
+    assert "figB1_sampled_hopper.png" in (tmp_path / "report.md").read_text()
+    with open(tmp_path / "runs.csv") as f:
+        cells = {(r["method"], r["eta"]): r["sampled_imputation_mse_mean"] for r in csv.DictReader(f)}
+    assert cells[("bi", "0.3")] == "0.5" and cells[("fa", "0.3")] == ""
 
 
 def test_a_run_with_a_nan_belief_likelihood_is_not_finite_and_the_report_says_so(tmp_path):
