@@ -16,10 +16,13 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_
 PAUSE=${PAUSE:-500}
 TASK=${TASK:-ant}
 METHODS=${METHODS:-bi,ei,ppo,fa,bmi,dr,adr}
+# Session 31: also 10 episodes with sampled actions per run (sampled_* columns, figB1_sampled):
+# imputation scored on the states training visits. SAMPLED=0 for the protocol alone.
+SAMPLED=${SAMPLED:-10}
 T0=$(date +%s)
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/card.txt"
 timeout $(( PAUSE + 60 )) python3 -u -m experiments.sweep --tasks "$TASK" --methods "$METHODS" --seeds 3 \
-  --exclusive-timing --state /tmp/sweep_state --pause-after "$PAUSE" --timeout $(( PAUSE + 50 )) \
+  --sampled-episodes "$SAMPLED" --exclusive-timing --state /tmp/sweep_state --pause-after "$PAUSE" --timeout $(( PAUSE + 50 )) \
   --out /tmp/sweep_$TASK --archive "$OUT/sweep_$TASK.tar.gz" > "$OUT/sweep.log" 2>&1
 echo "sweep rc $? at $(( $(date +%s) - T0 )) s" | tee -a "$OUT/timeline.txt"
 nvidia-smi --query-gpu=memory.used,memory.total --format=csv | tee -a "$OUT/timeline.txt"
