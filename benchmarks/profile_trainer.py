@@ -134,7 +134,7 @@ def idle_time(intervals: list[tuple[float, float]], long_gap_us: float = 100.0) 
         else:
             end = max(end, hi)
     busy += end - start
-    span = max(hi for _, hi in ordered) - ordered[0][0]
+    span = end - ordered[0][0]  # sorted by start, the last stretch ends last
     return {
         "span_us": span,
         "busy_us": busy,
@@ -168,12 +168,13 @@ def summarize(events: list[dict], thread: dict[tuple, str], names: dict[str, str
     for e in events:
         if thread.get((e["pid"], e.get("tid")), "?") not in keep:
             continue
-        intervals.append((float(e.get("ts", 0.0)), float(e.get("ts", 0.0)) + float(e.get("dur", 0.0))))
+        duration = float(e.get("dur", 0.0))
+        begin = float(e.get("ts", 0.0))
+        intervals.append((begin, begin + duration))
         op_name = _lookup(names, e)
         attributed += op_name is not None
         in_graph = str((e.get("args") or {}).get("hlo_op", "")).startswith("command_buffer")
         path = "CUDA graphs (unnamed)" if op_name is None and in_graph else scope_path(op_name)
-        duration = float(e.get("dur", 0.0))
         scopes[path] += duration
         kernels[e.get("name", "?")] += duration
         kernel_scope.setdefault(e.get("name", "?"), path)

@@ -243,13 +243,13 @@ def write_all(out: str) -> None:
     write_csv(os.path.join(out, "curves.csv"), curves)
     write_csv(os.path.join(out, "execution.csv"), execution)
     figures = []
+    sampled = [r for r in rows if "sampled_imputation_mse_mean" in r]  # programs run with --sampled-episodes
     for task in sorted({r["task"] for r in rows}):
         if bar_figure(rows, task, "reward_mean", "reward_std", "episode reward", os.path.join(out, f"fig2_{task}.png")):
             figures.append(f"fig2_{task}.png")
         mse = os.path.join(out, f"figB1_{task}.png")
         if bar_figure(rows, task, "imputation_mse_mean", "imputation_mse_std", "imputation MSE (normalized)", mse):
             figures.append(f"figB1_{task}.png")
-        sampled = [r for r in rows if "sampled_imputation_mse_mean" in r]  # --sampled-episodes
         label = "imputation MSE, sampled actions (normalized)"
         mse = os.path.join(out, f"figB1_sampled_{task}.png")
         if sampled and bar_figure(
