@@ -11,6 +11,7 @@ import argparse
 import atexit
 import dataclasses
 import functools
+import math
 import shutil
 import statistics
 import tempfile
@@ -90,6 +91,12 @@ TINY_SIZES = Sizes(
 )
 
 
+# Set by ``benchmarks.throughput --compile-only``: ``time_compiled`` compiles (filling JAX's
+# persistent compilation cache for a later process) and runs nothing. Several such processes
+# can compile a suite's programs side by side on the host's cores while the device is idle.
+COMPILE_ONLY = False
+
+
 def time_compiled(fn: Callable, *args, min_seconds: float = 1.0, max_calls: int = 3) -> tuple[Any, float, float, float]:
     """(output, compile seconds, median seconds per call, first call's seconds).
 
@@ -100,10 +107,16 @@ def time_compiled(fn: Callable, *args, min_seconds: float = 1.0, max_calls: int 
     in the same process; benchmarks/results/headline-h200-2026-12-21). Then it is called
     again while the timed calls took less than ``min_seconds`` in all (short programs: the
     median of up to ``max_calls`` calls; long ones once).
+
+    Under ``COMPILE_ONLY`` nothing runs: the output is zeros of the program's output shapes
+    and both times are NaN.
     """
     start = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - start
+    if COMPILE_ONLY:
+        zeros = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), compiled.out_info)
+        return zeros, compile_s, math.nan, math.nan
     start = time.perf_counter()
     jax.block_until_ready(compiled(*args))
     first_call_s = time.perf_counter() - start

@@ -32,6 +32,11 @@ with JAX's persistent compilation cache in a fresh folder of this process unless
   ``filter_share_vs_ref`` = 1 − steps/s(bi) / steps/s(ref), ref = ``zero`` if measured
   (the same trainer and networks without the belief), else the oracle ``ppo``.
 
+To spare the device the compile times (each trainer ~40-80 s on the host, the device idle),
+``--compile-only`` processes started side by side compile a suite's programs into
+``JAX_COMPILATION_CACHE_DIR`` and run none; a later run with ``--compile-cache`` then loads
+them (its compile_s is the load time; the metadata's ``compile_cache`` says so).
+
 ratio_to_ceiling divides by the clean ceiling at the same env and total env count;
 ratio_to_brax by Brax PPO at the same env and num_envs (single-seed rows only). Each suite
 writes ``<out>/<suite>-<device>-<date>.json`` (rewritten after every row, so a run cut
@@ -49,7 +54,7 @@ from collections.abc import Callable
 
 # bippo_jax before any JAX computation: its import sizes XLA's CPU thread pool.
 import bippo_jax  # noqa: F401  (import order)
-from benchmarks import report
+from benchmarks import measure, report
 from benchmarks.measure import (
     ETA,
     GPU_SIZES,
@@ -259,6 +264,12 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, Sizes]:
     parser.add_argument("--brax-batch-size", type=int, help="Brax's batch_size (its unroll = steps/(batch·mb))")
     parser.add_argument("--time-budget", type=float, help="seconds after which no new measurement starts")
     parser.add_argument("--compile-cache", action="store_true", help="allow JAX's persistent compilation cache")
+    parser.add_argument(
+        "--compile-only",
+        action="store_true",
+        help="compile the suites' programs into JAX_COMPILATION_CACHE_DIR and run none (no Brax row): "
+        "several such processes fill the cache side by side for a later --compile-cache run",
+    )
     parser.add_argument("--out", default="benchmarks/results", help="folder for the JSON and PNG files")
     args = parser.parse_args(argv)
     suites = list(SUITES) if args.suite == "all" else args.suite.split(",")
@@ -266,6 +277,10 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, Sizes]:
         if suite not in SUITES:
             parser.error(f"--suite {suite!r} is unknown; allowed: {', '.join(SUITES)}, all")
     args.suites = suites
+    if args.compile_only and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        parser.error("--compile-only fills the persistent compilation cache: set JAX_COMPILATION_CACHE_DIR")
+    if args.compile_only:
+        args.compile_cache, args.no_brax = True, True  # Brax's train compiles inside its own run
 
     def ints(text):
         return tuple(int(x) for x in text.split(","))
@@ -304,6 +319,7 @@ def known_methods(specs: str) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     args, sizes = parse_args(argv)
+    measure.COMPILE_ONLY = args.compile_only
     if not args.compile_cache:
         # compile_s must measure compilation, not a hit from an earlier run: a cache of this
         # process only (it still serves Brax's second, identical compile: brax_ppo.py).
@@ -317,6 +333,10 @@ def main(argv: list[str] | None = None) -> int:
         "brax": bench.brax,
         "eta": ETA,
         "sigma": SIGMA,
+        # with the cache allowed, compile_s of a program compiled before (e.g. by --compile-only
+        # processes) is the time to load it
+        "compile_cache": args.compile_cache,
+        "compile_only": args.compile_only,
     }
     meta = report.metadata(config)
     os.makedirs(args.out, exist_ok=True)
@@ -331,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
         getattr(bench, suite)()
         write()
         rows = bench.with_ratios(bench.rows)
-        if rows:
+        if rows and not args.compile_only:
             report.plot(suite, meta, rows, json_path[: -len(".json")] + ".png")
         print(f"wrote {json_path}", flush=True)
         tables.append(report.markdown_table(suite, meta, rows))

@@ -84,6 +84,32 @@ def test_programs_are_timed_after_one_untimed_call():
     assert len(calls) == 1 + 3  # short programs: the median of max_calls timed calls
 
 
+def test_compile_only_compiles_and_runs_nothing(monkeypatch):
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks import measure
+
+    calls = []
+
+    def program(x):
+        jax.debug.callback(lambda _: calls.append(1), x)
+        return {"y": x + 1, "n": jnp.arange(3)}
+
+    monkeypatch.setattr(measure, "COMPILE_ONLY", True)
+    out, compile_s, run_s, first_call_s = measure.time_compiled(program, jnp.ones(()))
+    assert calls == [] and compile_s > 0 and math.isnan(run_s) and math.isnan(first_call_s)
+    assert out["y"].shape == () and out["n"].shape == (3,) and out["n"].dtype == jnp.arange(3).dtype
+    assert not out["n"].any()  # zeros of the output's shapes, not values of a run
+
+
+def test_compile_only_needs_a_persistent_cache_to_fill(monkeypatch, capsys):
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    with pytest.raises(SystemExit):
+        throughput.main(["--suite", "envs", "--tiny", "--compile-only"])
+    assert "JAX_COMPILATION_CACHE_DIR" in capsys.readouterr().err
+
+
 def test_filter_share_of_a_model_epochs_row_counts_its_refiltered_epochs():
     """A ``bi:model_epochs=k`` row re-filters in k of the 4 epochs the filter row timed."""
     bench = throughput.Bench(throughput.TINY_SIZES, ["bi"], brax=False, time_budget=None)
