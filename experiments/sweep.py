@@ -276,12 +276,15 @@ def run_is_finite(eval_returns, row: dict) -> bool:
     method without one reports NaN calibration columns as "not measured", and its coverage
     is NaN too, while a belief's coverage (a fraction of components) is always a number.
     Steps whose belief has no density are left out of the NLL and counted in
-    ``belief_nll_invalid``; the NLL is NaN, and the run not finite, only if no step had one."""
+    ``belief_nll_invalid``; the NLL is NaN, and the run not finite, only if no step had one.
+    The same holds for the ``sampled_*`` columns of the sampled-action episodes, where the
+    row has them."""
     import numpy as np
 
     keys = ["reward_mean", "imputation_mse_mean"]
     if not np.isnan(row["belief_coverage"]):
         keys += ["belief_nll", "belief_nll_median", "belief_coverage", "belief_nll_invalid"]
+    keys += [f"sampled_{k}" for k in keys if f"sampled_{k}" in row]
     return bool(np.all(np.isfinite(eval_returns)) and all(np.isfinite(row[k]) for k in keys))
 
 

@@ -241,6 +241,12 @@ def test_a_run_with_a_nan_belief_likelihood_is_not_finite_and_the_report_says_so
     nan_nll = _row("hopper", "bi", 0.3, 1.0, 1, 30.0) | calibrated | dict(belief_nll=np.nan)
     assert not sweep.run_is_finite(returns, nan_nll)
     assert not sweep.run_is_finite(np.array([10.0, np.nan]), _row("hopper", "ei", 0.3, 1.0, 0, 30.0) | no_belief)
+    # the sampled-action episodes' columns count where the run has them
+    sampled = {f"sampled_{k}": v for k, v in (calibrated | dict(reward_mean=5.0, imputation_mse_mean=0.1)).items()}
+    assert sweep.run_is_finite(returns, _row("hopper", "bi", 0.3, 1.0, 0, 30.0) | calibrated | sampled)
+    for key in ("sampled_reward_mean", "sampled_belief_nll"):
+        bad = _row("hopper", "bi", 0.3, 1.0, 0, 30.0) | calibrated | sampled | {key: np.nan}
+        assert not sweep.run_is_finite(returns, bad), key
     rows = [_row("hopper", "bi", 0.3, 1.0, 0, 30.0) | calibrated | dict(finite=True), nan_nll | dict(finite=False)]
     _write_program(tmp_path, "hopper", "bi", rows)
     report.write_all(str(tmp_path))
