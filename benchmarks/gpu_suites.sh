@@ -7,7 +7,8 @@
 # the host's cores into JAX's persistent cache, and each measuring process loads them (its
 # compile_s is then a load time: the JSON's config says compile_cache). If the machine was
 # given back between the calls, the second one compiles in its own process (--time-budget
-# keeps what finished). Writes $OUT/results.tar.gz, $OUT/<part>.log and $OUT/precompile.log.
+# keeps what finished). Writes $OUT/results.tar.gz, $OUT/<part>.log, $OUT/precompile.log and
+# $OUT/cache_logs.tar.gz.
 set -u
 PART=${PART:-envs}
 if [ ! -f /tmp/site/.installed ]; then
@@ -17,6 +18,11 @@ fi
 export PYTHONPATH=/tmp/site:$PWD GIT_COMMIT=${GIT_COMMIT:-unknown} PYTHONUNBUFFERED=1
 export XLA_FLAGS=--xla_gpu_autotune_level=0
 export JAX_COMPILATION_CACHE_DIR=/tmp/bench_jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
+# Every persistent-cache hit, miss and write, and the hash of each part of every key, go to
+# stderr (kept apart in $OUT/cache_logs.tar.gz): session 32's GPU run missed the cache for 4
+# of 37 programs, which a CPU rerun of the same steps did not reproduce.
+export JAX_DEBUG_LOG_MODULES=jax._src.compiler,jax._src.cache_key
+mkdir -p /tmp/cache_logs
 T0=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - T0 )) s] $*" | tee -a "$OUT/timeline.txt"; }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee -a "$OUT/timeline.txt"
@@ -29,7 +35,7 @@ SMALL="--updates 1 --steps-per-update 81920"
 precompile() {  # name, then the throughput arguments of one compile-only process
   local name=$1; shift
   XLA_PYTHON_CLIENT_PREALLOCATE=false timeout "${PRECOMPILE_S:-330}" python3 -m benchmarks.throughput \
-    --compile-only "$@" --out /tmp/precompile/"$name" > /tmp/precompile_"$name".log 2>&1
+    --compile-only "$@" --out /tmp/precompile/"$name" > /tmp/precompile_"$name".log 2> /tmp/cache_logs/precompile_"$name".err
   echo "$name rc $?" >> /tmp/precompile_"$name".log
 }
 
@@ -53,12 +59,17 @@ if [[ $PART == envs ]]; then
   cat "$OUT/precompile.log"
   stamp "measure envs"
   python3 -u -m benchmarks.throughput --suite envs $ENVS --compile-cache --time-budget "${BUDGET:-420}" \
-    --out /tmp/results > "$OUT/envs.log" 2>&1
+    --out /tmp/results > "$OUT/envs.log" 2> /tmp/cache_logs/envs.err
 else
   stamp "measure $PART"
   python3 -u -m benchmarks.throughput --suite "$PART" $SMALL --compile-cache --time-budget "${BUDGET:-420}" \
-    --out /tmp/results > "$OUT/${PART//,/_}.log" 2>&1
+    --out /tmp/results > "$OUT/${PART//,/_}.log" 2> /tmp/cache_logs/"${PART//,/_}".err
 fi
 stamp "measured: rc $?"
 tar -czf "$OUT/results.tar.gz" -C /tmp results
+tar -czf "$OUT/cache_logs.tar.gz" -C /tmp cache_logs
+for f in /tmp/cache_logs/*.err; do  # the programs that matter: the trainers and the ceilings
+  echo "$(basename "$f"): $(grep -c "cache hit for 'jit_\(train_fn\|run\)'" "$f") hits," \
+    "$(grep -c "CACHE MISS for 'jit_\(train_fn\|run\)'" "$f") misses of jit_train_fn/jit_run"
+done | tee -a "$OUT/timeline.txt"
 tail -n 45 "$OUT"/*.log | grep -v "^$"
