@@ -55,10 +55,13 @@ class Agent:
 
     def step(self, params, state, inp: StepInput, noise_var: jax.Array) -> tuple[Any, AgentOutput]:
         """Imputer update, then π and V on its output (one environment, one step)."""
-        state, imputation = self.imputer.step(params["imputer"], state, inp, noise_var, self._first_layer(params))
+        state, imputation = self.imputer.step(params["imputer"], state, inp, noise_var, self.first_layer_fn(params))
         return state, self._heads(params, imputation)
 
-    def _first_layer(self, params):
+    def first_layer_fn(self, params):
+        """s ↦ the actor-critic's first layer at ``params``: what BI-PPO's transition network
+        reads with ``share_first_layer`` (the paper's shared layer)."""
+
         def first_layer(s):
             return self.actor_critic.apply(params["actor_critic"], s, method=ActorCritic.first_layer)
 
@@ -125,7 +128,7 @@ class Agent:
 
             def replay_step(before, after, inp):
                 imputation = self.imputer.replay_step(
-                    params["imputer"], before, after, inp, noise_var, self._first_layer(params)
+                    params["imputer"], before, after, inp, noise_var, self.first_layer_fn(params)
                 )
                 return self._heads(params, imputation)
 
@@ -141,7 +144,7 @@ class Agent:
         stateless method."""
         if not jax.tree.leaves(state):  # () has nothing to stack: it serves every step as is
             return state, state
-        first_layer = self._first_layer(params)
+        first_layer = self.first_layer_fn(params)
 
         def body(carry, inp):
             new, _ = self.imputer.step(params["imputer"], carry, inp, noise_var, first_layer)

@@ -73,7 +73,7 @@ def _priors(agent, params, inputs: StepInput, previous) -> tuple[jax.Array, jax.
     """(μ̃_t, diag Σ̃_t) [T, B, D] for every recorded step: the filter's prediction from b_{t−1}
     and a_{t−1} (b̃_1 at an episode's first step)."""
     obs_dim = inputs.obs.shape[-1]
-    predict, initial = agent.imputer._predict_fn(params["imputer"], obs_dim, agent._first_layer(params))
+    predict, initial = agent.imputer.predict_fn(params["imputer"], obs_dim, agent.first_layer_fn(params))
 
     def one(prev, prev_action, is_first):
         prior = predict_prior(predict, initial, prev, prev_action, is_first)

@@ -315,8 +315,8 @@ def test_model_check_predicts_from_the_belief_each_recorded_step_started_from(pr
     assert not np.allclose(prior[~first], np.asarray(previous.mean)[~first], atol=1e-4)  # the model moved them
     initial_var = np.diagonal(
         np.asarray(
-            protocol.agent.imputer._predict_fn(
-                state.params["imputer"], prior.shape[-1], protocol.agent._first_layer(state.params)
+            protocol.agent.imputer.predict_fn(
+                state.params["imputer"], prior.shape[-1], protocol.agent.first_layer_fn(state.params)
             )[1].cov
         )
     )

@@ -96,7 +96,7 @@ class BeliefImputer:
     def initial_state(self, params, obs_dim, action_dim):
         return Belief(mean=jnp.zeros((obs_dim,)), cov=jnp.eye(obs_dim))
 
-    def _predict_fn(self, params, obs_dim, first_layer):
+    def predict_fn(self, params, obs_dim, first_layer):
         """(b_{t−1}, a_{t−1}) ↦ b̃_t, and the learned initial belief b̃_1."""
         transition, initial_module, torso = self._modules(obs_dim)
         if not self.share_first_layer:
@@ -130,7 +130,7 @@ class BeliefImputer:
         )
 
     def step(self, params, state: Belief, inp: StepInput, noise_var, first_layer):
-        predict, initial = self._predict_fn(params, inp.obs.shape[-1], first_layer)
+        predict, initial = self.predict_fn(params, inp.obs.shape[-1], first_layer)
         posterior, _prior, log_lik = filter_step(
             predict,
             initial,
@@ -151,7 +151,7 @@ class BeliefImputer:
         −log N(H x_t | H μ̃_t, H (Σ̃_t + Σε) Hᵀ): one Cholesky factor and one triangular solve
         of a vector, without the gain's D right-hand sides or the Joseph form's products.
         """
-        predict, initial = self._predict_fn(params, inp.obs.shape[-1], first_layer)
+        predict, initial = self.predict_fn(params, inp.obs.shape[-1], first_layer)
         prior = predict_prior(predict, initial, jax.lax.stop_gradient(state), inp.prev_action, inp.is_first)
         log_lik = log_likelihood_in_form(
             self.kalman_update, inp.obs, inp.mask, prior.mean, prior.cov, jnp.diag(noise_var)

@@ -66,7 +66,7 @@ def main(run_dir: str, which: str, num_envs: int) -> None:
     config, agent, params = run.config, run.agent, run.params
     env = make_env(config.env, config.resolved_backend, config.episode_length, config.action_repeat)
     dim = agent.obs_dim
-    predict, initial = agent.imputer._predict_fn(params["imputer"], dim, agent._first_layer(params))
+    predict, initial = agent.imputer.predict_fn(params["imputer"], dim, agent.first_layer_fn(params))
     prior_of = jax.jit(
         jax.vmap(jax.vmap(lambda m, c, a, first: predict_prior(predict, initial, Belief(m, c), a, first)))
     )

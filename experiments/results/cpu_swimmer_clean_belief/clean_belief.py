@@ -35,8 +35,8 @@ best, setting = jax.tree.map(lambda x: x[run_index], (carry.best, carry.state.se
 print("best eval", float(best.eval_return), "after update", int(best.update))
 env, agent = protocol.env, protocol.agent
 noise_var = noise_variance(best.norm, setting.sigma)
-predict, initial = agent.imputer._predict_fn(
-    best.params["imputer"], carry_shape.state.norm.mean.shape[-1], agent._first_layer(best.params)
+predict, initial = agent.imputer.predict_fn(
+    best.params["imputer"], carry_shape.state.norm.mean.shape[-1], agent.first_layer_fn(best.params)
 )
 for episode_key in range(num_episodes):
     trace = record_episode(
