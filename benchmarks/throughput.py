@@ -277,9 +277,9 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, Sizes]:
         if suite not in SUITES:
             parser.error(f"--suite {suite!r} is unknown; allowed: {', '.join(SUITES)}, all")
     args.suites = suites
-    if args.compile_only and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        parser.error("--compile-only fills the persistent compilation cache: set JAX_COMPILATION_CACHE_DIR")
     if args.compile_only:
+        if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+            parser.error("--compile-only fills the persistent compilation cache: set JAX_COMPILATION_CACHE_DIR")
         args.compile_cache, args.no_brax = True, True  # Brax's train compiles inside its own run
 
     def ints(text):

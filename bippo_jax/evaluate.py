@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import itertools
 import json
 import os
@@ -229,15 +230,13 @@ def make_protocol(
         metrics = {k: v.reshape((num_chunks * every,))[: config.num_updates] for k, v in records.metrics.items()}
         scores, updates = records.eval_return, records.eval_update
         k_execute = jax.random.fold_in(key, 1)
-        best, setting = carry.best, carry.state.setting
-        episodes = execute(env, agent, best.params, best.norm, setting, k_execute, num_episodes, config.episode_length)
+        best = carry.best
+        run_best = functools.partial(execute, env, agent, best.params, best.norm, carry.state.setting)
+        episodes = run_best(k_execute, num_episodes, config.episode_length)
         sampled = None
         if sampled_episodes:
             k_sampled = jax.random.fold_in(key, 3)
-            sampled = execute(
-                env, agent, best.params, best.norm, setting, k_sampled, sampled_episodes, config.episode_length,
-                deterministic=False,
-            )  # fmt: skip
+            sampled = run_best(k_sampled, sampled_episodes, config.episode_length, deterministic=False)
         return ProtocolResult(carry.state, metrics, scores, updates, best, episodes, sampled)
 
     def protocol_fn(key: jax.Array, eta=None, sigma=None) -> ProtocolResult:
