@@ -20,9 +20,11 @@ import jax.numpy as jnp
 # not installed (it then runs without it). We never use Warp, and that line before every
 # command's output reads like an error, so the import that triggers it is kept quiet.
 with contextlib.redirect_stdout(io.StringIO()):
-    import mujoco.mjx  # noqa: F401
+    import mujoco.mjx
+from brax import base as brax_base
 from brax import envs as brax_envs
 from brax.envs.base import Env
+from brax.mjx import pipeline as mjx_pipeline
 
 # Our names -> Brax registry names (identical today; kept explicit so a Brax rename
 # breaks here, with a clear message, not deep in a trace).
@@ -59,18 +61,62 @@ def _patch_brax_fluid() -> None:
     fluid.jp = compat
 
 
+def kinematic_init(sys, q, qd, act=None, ctrl=None, unused_debug=False) -> mjx_pipeline.State:
+    """``brax.mjx.pipeline.init`` with kinematics in place of the whole forward dynamics.
+
+    Brax's init runs ``mjx.forward`` (collision, constraints and the constraint solver's
+    while loop: as large a program as a step) only to fill fields that no reset reads: every
+    Brax task's reset observation and reward read q, qd and the link frames x = (xpos, xquat)
+    and velocities xd (from cvel and subtree_com). This init computes just those:
+    ``mjx.kinematics`` (x), ``mjx.com_pos`` (subtree_com, cdof) and ``mjx.com_vel`` (cvel).
+    The first step is unchanged, because ``mjx.step`` begins with ``mjx.forward`` from
+    (qpos, qvel, act, ctrl, qacc_warmstart), and ``mjx.forward`` leaves qacc_warmstart at
+    ``make_data``'s zeros in both inits (only a step's ``_advance`` sets it). What it saves is
+    compilation: every reset in a program (the trainer's init, each evaluation) compiles
+    without a second copy of the solver.
+    """
+    data = mujoco.mjx.make_data(sys).replace(qpos=q, qvel=qd)
+    if act is not None:
+        data = data.replace(act=act)
+    if ctrl is not None:
+        data = data.replace(ctrl=ctrl)
+    data = mujoco.mjx.com_vel(sys, mujoco.mjx.com_pos(sys, mujoco.mjx.kinematics(sys, data)))
+
+    # From here on exactly brax.mjx.pipeline.init's conversion of Data to a Brax State.
+    x = brax_base.Transform(pos=data.xpos[1:], rot=data.xquat[1:])
+    cvel = brax_base.Motion(vel=data.cvel[1:, 3:], ang=data.cvel[1:, :3])
+    offset = data.xpos[1:, :] - data.subtree_com[sys.body_rootid[1:]]
+    xd = brax_base.Transform.create(pos=offset).vmap().do(cvel)
+    contact = data._impl.contact  # where mujoco-mjx 3.17 keeps it (``data.contact`` is deprecated)
+    fields = {**data.__dict__, "contact": mjx_pipeline._reformat_contact(sys, contact)}
+    return mjx_pipeline.State(q=data.qpos, qd=data.qvel, x=x, xd=xd, **fields)
+
+
+# Brax's MJX pipeline with the kinematic init; its step unchanged.
+KINEMATIC_RESET_PIPELINE = types.SimpleNamespace(init=kinematic_init, step=mjx_pipeline.step)
+
+
 def default_backend(name: str) -> str:
     return "generalized" if name == "swimmer" else "mjx"
 
 
 @functools.cache
-def make_env(name: str, backend: str = "auto", episode_length: int = 1000, action_repeat: int = 1) -> Env:
+def make_env(
+    name: str,
+    backend: str = "auto",
+    episode_length: int = 1000,
+    action_repeat: int = 1,
+    kinematic_reset: bool = True,
+) -> Env:
     """Returns the Brax task ``name``, wrapped for training.
 
     The wrapped env is batched: ``reset(keys[B])`` and ``step(state[B], action[B, A])``
     (Brax's VmapWrapper), truncates episodes after ``episode_length`` agent steps with
     ``state.info['truncation'] = 1`` (EpisodeWrapper), and auto-resets finished episodes
     so that the returned observation of a done step is the next episode's first one.
+    On the ``mjx`` backend a reset computes kinematics only (``kinematic_init``: the same
+    observations and steps, a smaller program); ``kinematic_reset=False`` keeps Brax's full
+    ``mjx.forward`` at reset, for code that reads contact or constraint fields of a reset state.
     Cached, so tests and benchmarks share one instance (and its compiled functions).
     """
     if name not in BRAX_NAMES:
@@ -81,6 +127,8 @@ def make_env(name: str, backend: str = "auto", episode_length: int = 1000, actio
     with warnings.catch_warnings():  # Brax's notice that its own pipelines are unmaintained
         warnings.filterwarnings("ignore", message="Brax System, piplines", category=UserWarning)
         env = brax_envs.get_environment(BRAX_NAMES[name], backend=backend)
+    if backend == "mjx" and kinematic_reset:
+        env._pipeline = KINEMATIC_RESET_PIPELINE  # PipelineEnv.pipeline_init calls _pipeline.init
     return brax_envs.training.wrap(env, episode_length=episode_length, action_repeat=action_repeat)
 
 
