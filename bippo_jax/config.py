@@ -54,6 +54,9 @@ class Config:
       backend: Brax physics backend; ``auto`` = ``mjx``, except ``generalized`` for swimmer.
       episode_length: steps before an episode is truncated.
       action_repeat: physics steps per agent step.
+      kinematic_reset: on ``mjx``, a reset computes kinematics only (``envs.kinematic_init``:
+        the same observations and steps as Brax's full ``mjx.forward``, a smaller program to
+        compile); false keeps Brax's reset.
     Corruption (paper §"Generative Model"): x = (s + ε) ⊙ w, √Σε = σ·0.01·I
       mechanism: ``mcar`` (w_i ~ Bernoulli(1-η)) or ``mar`` (the paper's mechanism).
       eta: missing ratio η ∈ [0, 1). sigma: noise factor σ ≥ 0.
@@ -181,6 +184,7 @@ class Config:
     backend: str = "auto"
     episode_length: int = 200
     action_repeat: int = 1
+    kinematic_reset: bool = True
 
     mechanism: str = "mcar"
     eta: float = 0.1

@@ -395,7 +395,9 @@ def evaluate_run(
     sigmas = [config.sigma] if sigmas is None else list(sigmas)
     check_corruption(etas, sigmas)
     grid = list(itertools.product(etas, sigmas))
-    env = make_env(config.env, config.resolved_backend, config.episode_length, config.action_repeat)
+    env = make_env(
+        config.env, config.resolved_backend, config.episode_length, config.action_repeat, config.kinematic_reset
+    )
     key = jax.random.PRNGKey(seed)
 
     def one(eta, sigma):

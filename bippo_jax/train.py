@@ -370,7 +370,9 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
     ``jax.debug.callback``. Sizes are checked here, before anything is traced.
     """
     validate(config)
-    env = make_env(config.env, config.resolved_backend, config.episode_length, config.action_repeat)
+    env = make_env(
+        config.env, config.resolved_backend, config.episode_length, config.action_repeat, config.kinematic_reset
+    )
     split_envs = _env_splitter(config)
     obs_dim, action_dim = observation_size(env), env.action_size
     agent = make_agent(config, obs_dim, action_dim)

@@ -89,3 +89,12 @@ def test_other_backends_keep_brax_reset():
 def test_mjx_envs_use_the_kinematic_reset_unless_asked():
     assert envs.make_env("ant").unwrapped._pipeline is envs.KINEMATIC_RESET_PIPELINE
     assert envs.make_env("ant", kinematic_reset=False).unwrapped._pipeline is not envs.KINEMATIC_RESET_PIPELINE
+
+
+@pytest.mark.parametrize("kinematic_reset", [True, False])
+def test_the_config_chooses_the_reset(kinematic_reset):
+    from bippo_jax.config import make_config
+    from bippo_jax.train import make_trainer
+
+    trainer = make_trainer(make_config({"env": "inverted_pendulum", "kinematic_reset": kinematic_reset}))
+    assert (trainer.env.unwrapped._pipeline is envs.KINEMATIC_RESET_PIPELINE) == kinematic_reset
