@@ -65,7 +65,7 @@ def kinematic_init(sys, q, qd, act=None, ctrl=None, unused_debug=False) -> mjx_p
     """``brax.mjx.pipeline.init`` with kinematics in place of the whole forward dynamics.
 
     Brax's init runs ``mjx.forward`` (collision, constraints and the constraint solver's
-    while loop: as large a program as a step) only to fill fields that no reset reads: every
+    iterations: as large a program as a step) only to fill fields that no reset reads: every
     Brax task's reset observation and reward read q, qd and the link frames x = (xpos, xquat)
     and velocities xd (from cvel and subtree_com). This init computes just those:
     ``mjx.kinematics`` (x), ``mjx.com_pos`` (subtree_com, cdof) and ``mjx.com_vel`` (cvel).
