@@ -374,6 +374,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", default="ant,halfcheetah,hopper", help=f"comma-separated, of {', '.join(TASKS)}")
     parser.add_argument("--methods", default=",".join(FIGURE_METHODS + ("ppo",)))
+    parser.add_argument(
+        "--only",
+        help="comma-separated programs <task>_<method> of the --tasks × --methods grid to run, the rest left out "
+        "(e.g. --tasks ant,halfcheetah --methods bmi,bi --only ant_bmi,halfcheetah_bi: one task's last method "
+        "beside the next task's first, sharing the device)",
+    )
     parser.add_argument("--etas", default="0,0.1,0.2,0.3")
     parser.add_argument("--sigmas", default="0.1,1")
     parser.add_argument("--seeds", type=int, default=3)
@@ -512,6 +518,13 @@ def plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[dict
             )
             | ({"sampled_episodes": args.sampled_episodes} if args.sampled_episodes else {})
         )
+    if args.only is not None:
+        only = parse_list(args.only, str)
+        names = [spec["name"] for spec in specs]
+        unknown = [name for name in only if name not in names]
+        if unknown or not only:
+            parser.error(f"--only {args.only!r}: {unknown or 'empty'} not in the grid's programs {', '.join(names)}")
+        specs = [spec for spec in specs if spec["name"] in only]
     return specs
 
 

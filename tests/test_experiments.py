@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 
 import numpy as np
@@ -119,6 +120,23 @@ def test_sweep_settings_and_plan_validate_before_compiling():
     for layout in sweep.LAYOUTS:
         for method in ("bi", "dr", "ppo"):
             make_config(sweep.program_overrides(layout, "hopper", method, None, {}))
+
+
+def test_sweep_only_picks_programs_of_the_grid():
+    from experiments import sweep
+
+    parser = argparse.ArgumentParser()
+    grid = dict(
+        tasks="ant,halfcheetah", methods="bmi,bi", etas="0,0.3", sigmas="1", seeds=1, episodes=1,
+        sampled_episodes=0, no_clean=False, layout="tiny", steps=None, set=[],
+    )  # fmt: skip
+    specs = sweep.plan(parser, argparse.Namespace(**grid, only="ant_bmi,halfcheetah_bi"))
+    assert [s["name"] for s in specs] == ["ant_bmi", "halfcheetah_bi"]
+    assert specs[1]["overrides"]["env"] == "halfcheetah" and specs[1]["overrides"]["method"] == "bi"
+    assert len(sweep.plan(parser, argparse.Namespace(**grid, only=None))) == 4
+    for bad in ("ant_ppo", "hopper_bi", ""):
+        with pytest.raises(SystemExit):
+            sweep.plan(parser, argparse.Namespace(**grid, only=bad))
 
 
 def test_a_task_override_changes_its_task_only_and_yields_to_set():

@@ -14,18 +14,22 @@ export PYTHONPATH=/tmp/site:$PWD
 export GIT_COMMIT=${GIT_COMMIT:-unknown} XLA_FLAGS=--xla_gpu_autotune_level=0
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 PAUSE=${PAUSE:-500}
-TASK=${TASK:-ant}
+TASK=${TASK:-ant}  # or several: TASK=ant,halfcheetah
 METHODS=${METHODS:-bi,ei,ppo,fa,bmi,dr,adr}
+# ONLY: programs of the TASK × METHODS grid to run, e.g. TASK=ant,halfcheetah METHODS=bmi,bi,ei,ppo
+# ONLY=ant_bmi,halfcheetah_bi,halfcheetah_ei,halfcheetah_ppo (one task's last method beside the next's first).
+ONLY=${ONLY:-}
+NAME=${TASK//,/_}
 # Session 31: also 10 episodes with sampled actions per run (sampled_* columns, figB1_sampled):
 # imputation scored on the states training visits. SAMPLED=0 for the protocol alone.
 SAMPLED=${SAMPLED:-10}
 T0=$(date +%s)
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/card.txt"
-timeout $(( PAUSE + 60 )) python3 -u -m experiments.sweep --tasks "$TASK" --methods "$METHODS" --seeds 3 \
+timeout $(( PAUSE + 60 )) python3 -u -m experiments.sweep --tasks "$TASK" --methods "$METHODS" ${ONLY:+--only "$ONLY"} --seeds 3 \
   --sampled-episodes "$SAMPLED" --exclusive-timing --state /tmp/sweep_state --pause-after "$PAUSE" --timeout $(( PAUSE + 50 )) \
-  --out /tmp/sweep_$TASK --archive "$OUT/sweep_$TASK.tar.gz" > "$OUT/sweep.log" 2>&1
+  --out /tmp/sweep_$NAME --archive "$OUT/sweep_$NAME.tar.gz" > "$OUT/sweep.log" 2>&1
 echo "sweep rc $? at $(( $(date +%s) - T0 )) s" | tee -a "$OUT/timeline.txt"
 nvidia-smi --query-gpu=memory.used,memory.total --format=csv | tee -a "$OUT/timeline.txt"
 du -sh /tmp/sweep_state | tee -a "$OUT/timeline.txt"
-grep -h -E "^\[$TASK|compile" /tmp/sweep_$TASK/*.log | tail -n 30
+grep -h -E "^\[|compile" /tmp/sweep_$NAME/*.log | grep -v WARNING | tail -n 30
 tail -n 15 "$OUT/sweep.log"
