@@ -66,7 +66,7 @@ def execute(
     key,
     num_episodes: int,
     episode_length: int,
-    deterministic: bool = True,
+    deterministic: bool | jax.Array = True,
 ) -> EpisodeMetrics:
     """``num_episodes`` episodes (one per fresh env, in parallel) under ``setting``, with the
     belief's calibration when the agent has one. Returns EpisodeMetrics [num_episodes].
@@ -232,11 +232,22 @@ def make_protocol(
         k_execute = jax.random.fold_in(key, 1)
         best = carry.best
         run_best = functools.partial(execute, env, agent, best.params, best.norm, carry.state.setting)
-        episodes = run_best(k_execute, num_episodes, config.episode_length)
+        k_sampled = jax.random.fold_in(key, 3)
         sampled = None
-        if sampled_episodes:
-            k_sampled = jax.random.fold_in(key, 3)
-            sampled = run_best(k_sampled, sampled_episodes, config.episode_length, deterministic=False)
+        if sampled_episodes == num_episodes:
+            # Both executions as one episode loop vmapped over the mode (the mean action, then
+            # sampled actions), each from its own key as below: the same episodes, and one
+            # compiled copy of the env step, the agent and the belief's scoring instead of two
+            # (a tiny Hopper BI sweep program compiled 46 s longer with the second copy).
+            modes = jnp.asarray([True, False])
+            both = jax.vmap(lambda k, mode: run_best(k, num_episodes, config.episode_length, deterministic=mode))(
+                jnp.stack([k_execute, k_sampled]), modes
+            )
+            episodes, sampled = (jax.tree.map(lambda x, i=i: x[i], both) for i in (0, 1))
+        else:
+            episodes = run_best(k_execute, num_episodes, config.episode_length)
+            if sampled_episodes:
+                sampled = run_best(k_sampled, sampled_episodes, config.episode_length, deterministic=False)
         return ProtocolResult(carry.state, metrics, scores, updates, best, episodes, sampled)
 
     def protocol_fn(key: jax.Array, eta=None, sigma=None) -> ProtocolResult:

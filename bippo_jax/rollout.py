@@ -138,18 +138,24 @@ def env_step(
     setting: Corruption,
     carry: EnvCarry,
     key,
-    deterministic: bool = False,
+    deterministic: bool | jax.Array = False,
     keep_policy_input: bool = False,
 ):
     """One agent step in every environment. Returns (carry, (Transition [B], EpisodeStats)).
 
-    ``deterministic`` acts with the policy mean (evaluation) instead of sampling;
+    ``deterministic`` acts with the policy mean (evaluation) instead of sampling; a traced
+    boolean (e.g. vmapped over both modes, so one compiled episode loop serves them) selects
+    between the two, drawing the sample from the same key either way.
     ``keep_policy_input`` stores the actor-critic's input in the transition.
     """
     k_action, k_obs, k_agent = jax.random.split(key, 3)
     inp, agent_state, out = act(agent, params, norm, setting, carry, k_agent)
     dist = policy.distribution(out.loc, out.log_std)
-    if deterministic:
+    if isinstance(deterministic, jax.Array):
+        sampled, sampled_log_prob = dist.sample_and_log_prob(seed=k_action)
+        action = jnp.where(deterministic, out.loc, sampled)
+        log_prob = jnp.where(deterministic, dist.log_prob(out.loc), sampled_log_prob)
+    elif deterministic:
         action = out.loc
         log_prob = dist.log_prob(action)
     else:
@@ -274,7 +280,7 @@ def run_episodes(
     key,
     num_envs: int,
     episode_length: int,
-    deterministic: bool,
+    deterministic: bool | jax.Array,
     belief_stats: bool = False,
 ) -> EpisodeMetrics:
     """One full episode in each of ``num_envs`` fresh environments under ``setting``.

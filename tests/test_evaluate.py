@@ -23,7 +23,7 @@ from bippo_jax.train import make_train, make_trainer
 
 ETAS, SIGMAS = (0.0, 0.5), (0.0, 1.0)
 NUM_EPISODES = 3
-NUM_SAMPLED = 2  # the protocol's episodes with sampled actions
+NUM_SAMPLED = NUM_EPISODES  # the protocol's episodes with sampled actions: as many, as the sweep runs
 
 
 @pytest.fixture(scope="module")
@@ -146,6 +146,23 @@ def test_the_sampled_episodes_execute_the_kept_parameters_with_sampled_actions(p
     mean_action = execute(*args, jax.random.fold_in(keys[i], 3), NUM_SAMPLED, config.episode_length)
     # every episode here lasts its 20 steps, so the rewards tie; the states visited differ
     assert not np.allclose(np.asarray(mean_action.imputation_mse), out.sampled_episodes.imputation_mse[i])
+
+
+def test_the_sampled_episodes_may_be_fewer_than_the_executed_ones(config):
+    """Unequal counts take two episode loops (equal ones, the sweep's, one vmapped over the
+    mode): the same executions of the kept parameters either way."""
+    protocol = make_protocol(config, 1, sampled_episodes=2)
+    key = jax.random.PRNGKey(5)
+    out = jax.jit(protocol.run)(key, 0.5, 1.0)
+    assert out.episodes.reward.shape == (1,) and out.sampled_episodes.reward.shape == (2,)
+    args = (protocol.env, protocol.agent, out.best.params, out.best.norm, out.state.setting)
+    for got, k, n, deterministic in ((out.episodes, 1, 1, True), (out.sampled_episodes, 3, 2, False)):
+        again = execute(*args, jax.random.fold_in(key, k), n, config.episode_length, deterministic=deterministic)
+        for name in again._fields:
+            # Two compilations of one computation, equal to float32 rounding; the NLL, a sum of
+            # terms of both signs, sat near 0.09 nats here and differed by 1e-6 (1.3e-5 relative).
+            tolerance = dict(atol=1e-5) if name.startswith("belief_nll") else {}
+            np.testing.assert_allclose(getattr(got, name), getattr(again, name), rtol=1e-5, err_msg=name, **tolerance)
 
 
 def test_clean_beliefs_are_exact_and_corrupted_ones_are_scored(result):
