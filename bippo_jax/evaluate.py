@@ -171,7 +171,9 @@ def make_protocol(
     are evaluated as the trainer would (``num_eval_envs`` episodes, ``deterministic_eval``)
     and kept, with their normalizer, if they scored best so far; the best are then executed
     for ``num_episodes`` deterministic episodes under the training setting (and, with
-    ``sampled_episodes`` > 0, for that many more with sampled actions, from their own key).
+    ``sampled_episodes`` > 0, for that many more with sampled actions, from their own key;
+    as many as ``num_episodes`` run as one episode loop vmapped over the mode, a smaller
+    program with the same episodes).
 
     The evaluation is unconditional rather than a ``lax.cond`` inside the update: under
     ``vmap`` (seeds, settings) a cond on the batched update counter becomes a select that
