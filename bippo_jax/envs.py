@@ -132,6 +132,14 @@ def make_env(
     return brax_envs.training.wrap(env, episode_length=episode_length, action_repeat=action_repeat)
 
 
+def env_from_config(config) -> Env:
+    """``make_env`` with a ``Config``'s environment keys (env, backend, episode_length,
+    action_repeat, kinematic_reset): the env its trainer and its evaluation both step."""
+    return make_env(
+        config.env, config.resolved_backend, config.episode_length, config.action_repeat, config.kinematic_reset
+    )
+
+
 def observation_size(env: Env) -> int:
     """D of a wrapped (batched) env, from the shape of its reset alone.
 

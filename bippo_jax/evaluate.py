@@ -399,7 +399,7 @@ def evaluate_run(
     """
     if actions not in ACTIONS:
         raise ConfigError(f"actions={actions!r}: allowed: {', '.join(ACTIONS)}")
-    from bippo_jax.envs import make_env
+    from bippo_jax.envs import env_from_config
     from bippo_jax.inference import load_run
 
     run = load_run(run_dir, which, seed_index)
@@ -408,9 +408,7 @@ def evaluate_run(
     sigmas = [config.sigma] if sigmas is None else list(sigmas)
     check_corruption(etas, sigmas)
     grid = list(itertools.product(etas, sigmas))
-    env = make_env(
-        config.env, config.resolved_backend, config.episode_length, config.action_repeat, config.kinematic_reset
-    )
+    env = env_from_config(config)
     key = jax.random.PRNGKey(seed)
 
     def one(eta, sigma):

@@ -42,7 +42,7 @@ import optax
 from bippo_jax import corruption, losses, normalization, parallel, policy
 from bippo_jax.agent import Agent, AgentOutput
 from bippo_jax.config import Config, validate
-from bippo_jax.envs import make_env, observation_size
+from bippo_jax.envs import env_from_config, observation_size
 from bippo_jax.methods import make_imputer
 from bippo_jax.networks import ActorCritic
 from bippo_jax.rollout import (
@@ -370,9 +370,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
     ``jax.debug.callback``. Sizes are checked here, before anything is traced.
     """
     validate(config)
-    env = make_env(
-        config.env, config.resolved_backend, config.episode_length, config.action_repeat, config.kinematic_reset
-    )
+    env = env_from_config(config)
     split_envs = _env_splitter(config)
     obs_dim, action_dim = observation_size(env), env.action_size
     agent = make_agent(config, obs_dim, action_dim)
