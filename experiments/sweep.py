@@ -498,9 +498,16 @@ def plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[dict
         parser.error("--seeds and --episodes must be positive")
     if args.sampled_episodes < 0:
         parser.error(f"--sampled-episodes {args.sampled_episodes}: must be >= 0 (0: none)")
+    pairs = list(itertools.product(tasks, methods))
+    if args.only is not None:
+        only, names = parse_list(args.only, str), [f"{task}_{method}" for task, method in pairs]
+        unknown = [name for name in only if name not in names]
+        if unknown or not only:
+            parser.error(f"--only {args.only!r}: {unknown or 'empty'} not in the grid's programs {', '.join(names)}")
+        pairs = [pair for pair, name in zip(pairs, names, strict=True) if name in only]
     extra = parse_overrides(args.set)
     specs = []
-    for task, method in itertools.product(tasks, methods):
+    for task, method in pairs:
         overrides = program_overrides(args.layout, task, method, args.steps, extra)
         settings = settings_for(method, etas, sigmas, clean=not args.no_clean)
         try:
@@ -518,13 +525,6 @@ def plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[dict
             )
             | ({"sampled_episodes": args.sampled_episodes} if args.sampled_episodes else {})
         )
-    if args.only is not None:
-        only = parse_list(args.only, str)
-        names = [spec["name"] for spec in specs]
-        unknown = [name for name in only if name not in names]
-        if unknown or not only:
-            parser.error(f"--only {args.only!r}: {unknown or 'empty'} not in the grid's programs {', '.join(names)}")
-        specs = [spec for spec in specs if spec["name"] in only]
     return specs
 
 
