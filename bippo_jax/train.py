@@ -746,14 +746,30 @@ def make_train(
     program for the whole run, ``run(init(key, eta, sigma), num_updates)`` of ``make_trainer``.
 
     ``metrics`` maps each name in ``metric_names(config)`` to an array [num_updates]; the
-    arguments and ``progress_fn`` are those of ``make_trainer``.
+    arguments and ``progress_fn`` are those of ``make_trainer``. Every spelling of the
+    arguments runs the same compiled program: the key as ``jax.random.PRNGKey(seed)`` or
+    ``jax.random.key(seed)``, η and σ as None (the config's), Python or NumPy floats, or
+    float32 arrays. ``train_fn.lower(key, ...)`` lowers it ahead of time; ``train_fn.program``
+    is the jitted program, which takes (uint32[2], float32, float32).
     """
     trainer = make_trainer(config, progress_fn)
 
-    def train_fn(key: jax.Array, eta: jax.Array | float | None = None, sigma: jax.Array | float | None = None):
+    def run(key: jax.Array, eta: jax.Array, sigma: jax.Array):
         return trainer.run(trainer.init(key, eta, sigma), config.num_updates, 0)
 
-    return jax.jit(train_fn)
+    program = jax.jit(run)
+
+    def train_fn(key: jax.Array, eta: jax.Array | float | None = None, sigma: jax.Array | float | None = None):
+        # jit keys its compiled programs on the arguments' types: a Python float (weakly typed),
+        # a float32 array and None are three, and so are the two spellings of a key, each a
+        # compile of the whole run (BI's: 85-96 s on a GPU). Here they all become one.
+        eta = jnp.asarray(config.eta if eta is None else eta, jnp.float32)
+        sigma = jnp.asarray(config.sigma if sigma is None else sigma, jnp.float32)
+        return program(raw_key(key), eta, sigma)
+
+    train_fn.lower = jax.jit(train_fn).lower  # type: ignore[attr-defined]
+    train_fn.program = program  # type: ignore[attr-defined]
+    return train_fn
 
 
 def main(argv: list[str] | None = None) -> int:

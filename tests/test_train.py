@@ -145,3 +145,27 @@ def test_typed_keys_train_as_their_raw_data_and_bad_keys_fail_naming_the_key(con
         with pytest.raises(TypeError, match="key: ") as error:
             jax.eval_shape(trainer.init, bad)
         assert says in str(error.value)
+
+
+def test_train_fn_compiles_once_for_every_spelling_of_its_arguments():
+    """η and σ as Python floats, NumPy floats, float32 arrays or None (the config's), and the
+    key as ``PRNGKey`` or typed ``key``, run one compiled program with the same results: to
+    jit each spelling is a signature of its own, which would compile the whole run again
+    (BI's: 85-96 s on a GPU). ``lower`` takes the same arguments."""
+    config = make_config(
+        dict(
+            env="inverted_pendulum", method="bi", eta=0.3, sigma=1.0, total_steps=256, num_envs=8,
+            unroll_length=32, seq_len=16, num_minibatches=2, update_epochs=1, eval_every=0,
+        )
+    )  # fmt: skip
+    train_fn = make_train(config)
+    first = train_fn(jax.random.PRNGKey(0), 0.3, 1.0)
+    others = [
+        train_fn(jax.random.key(0), np.float64(0.3), jnp.float32(1.0)),
+        train_fn(jax.random.PRNGKey(0)),
+        train_fn(jax.random.PRNGKey(0), jnp.asarray(0.3), 1),
+    ]
+    assert train_fn.program._cache_size() == 1  # jit's count of compiled signatures
+    for other in others:
+        jax.tree.map(np.testing.assert_array_equal, other, first)
+    assert isinstance(train_fn.lower(jax.random.key(0), 0.3), jax.stages.Lowered)  # ahead of time, as benchmarks do
