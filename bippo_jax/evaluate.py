@@ -54,7 +54,7 @@ from bippo_jax.rollout import (
     reset,
     run_episodes,
 )
-from bippo_jax.train import TrainState, make_trainer, raw_key
+from bippo_jax.train import TrainState, jit_one_signature, make_trainer, raw_key
 
 
 def execute(
@@ -148,7 +148,7 @@ class Protocol(NamedTuple):
     are pure and unjitted: vmap and jit them as ``run`` is (``chunk``'s index is shared).
     """
 
-    run: Callable[..., ProtocolResult]  # jitted (key, eta=None, sigma=None) -> ProtocolResult
+    run: Callable[..., ProtocolResult]  # (key, eta=None, sigma=None) -> ProtocolResult, one compiled program
     env: Any
     agent: Agent
     num_chunks: int  # chunks of eval_every updates, the last holding num_updates % eval_every if not 0
@@ -257,7 +257,7 @@ def make_protocol(
         carry, records = jax.lax.scan(lambda c, i: chunk(c, key, i), init(key, eta, sigma), jnp.arange(num_chunks))
         return finish(carry, key, records)
 
-    return Protocol(jax.jit(protocol_fn), env, agent, num_chunks, init, chunk, finish)
+    return Protocol(jit_one_signature(config, protocol_fn), env, agent, num_chunks, init, chunk, finish)
 
 
 # ---- one episode, step by step; execution time ----------------------------------------------

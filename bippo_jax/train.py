@@ -757,19 +757,28 @@ def make_train(
     def run(key: jax.Array, eta: jax.Array, sigma: jax.Array):
         return trainer.run(trainer.init(key, eta, sigma), config.num_updates, 0)
 
-    program = jax.jit(run)
+    return jit_one_signature(config, run)
 
-    def train_fn(key: jax.Array, eta: jax.Array | float | None = None, sigma: jax.Array | float | None = None):
+
+def jit_one_signature(config: Config, fn: Callable[[jax.Array, jax.Array, jax.Array], Any]) -> Callable[..., Any]:
+    """``fn(key, eta, sigma)`` jitted, behind ``call(key, eta=None, sigma=None)`` which gives it
+    every spelling of its arguments as one: the key as uint32[2] (``raw_key``), η and σ as
+    float32 (None: the config's). ``call.program`` is the jitted ``fn``; ``call.lower`` lowers
+    ``call`` ahead of time. Works under ``jax.vmap`` and ``jax.jit`` like the bare jit.
+    """
+    program = jax.jit(fn)
+
+    def call(key: jax.Array, eta: jax.Array | float | None = None, sigma: jax.Array | float | None = None):
         # jit keys its compiled programs on the arguments' types: a Python float (weakly typed),
         # a float32 array and None are three, and so are the two spellings of a key, each a
-        # compile of the whole run (BI's: 85-96 s on a GPU). Here they all become one.
+        # compile of the whole program (BI's train_fn: 85-96 s on a GPU). Here they are one.
         eta = jnp.asarray(config.eta if eta is None else eta, jnp.float32)
         sigma = jnp.asarray(config.sigma if sigma is None else sigma, jnp.float32)
         return program(raw_key(key), eta, sigma)
 
-    train_fn.lower = jax.jit(train_fn).lower  # type: ignore[attr-defined]
-    train_fn.program = program  # type: ignore[attr-defined]
-    return train_fn
+    call.lower = jax.jit(call).lower  # type: ignore[attr-defined]
+    call.program = program  # type: ignore[attr-defined]
+    return call
 
 
 def main(argv: list[str] | None = None) -> int:

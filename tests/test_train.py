@@ -169,3 +169,27 @@ def test_train_fn_compiles_once_for_every_spelling_of_its_arguments():
     for other in others:
         jax.tree.map(np.testing.assert_array_equal, other, first)
     assert isinstance(train_fn.lower(jax.random.key(0), 0.3), jax.stages.Lowered)  # ahead of time, as benchmarks do
+
+
+def test_jit_one_signature_gives_every_spelling_one_program_and_the_protocol_uses_it():
+    """The wrapper alone, on a program cheap to compile: the same six spellings, one entry."""
+    from bippo_jax.evaluate import make_protocol
+    from bippo_jax.train import jit_one_signature
+
+    config = make_config(dict(env="inverted_pendulum", eta=0.25, sigma=2.0))
+    call = jit_one_signature(config, lambda key, eta, sigma: (key, eta * sigma))
+    spellings = [
+        (jax.random.PRNGKey(1), 0.25, 2.0),
+        (jax.random.key(1), np.float64(0.25), jnp.float32(2.0)),
+        (jax.random.PRNGKey(1),),
+        (jax.random.PRNGKey(1), jnp.asarray(0.25), 2),
+    ]
+    outputs = [call(*s) for s in spellings]
+    assert call.program._cache_size() == 1
+    for key, product in outputs:
+        np.testing.assert_array_equal(key, jax.random.PRNGKey(1))
+        assert product.dtype == jnp.float32 and float(product) == 0.5
+    keys, products = jax.vmap(call, in_axes=(None, 0))(jax.random.key(1), jnp.asarray([0.25, 0.5]))
+    np.testing.assert_array_equal(products, [0.5, 1.0])
+    protocol = make_protocol(make_config(dict(env="inverted_pendulum", eval_every=1, total_steps=256, num_envs=8)))
+    assert protocol.run.program is not None  # built, not compiled: the protocol goes through the wrapper
