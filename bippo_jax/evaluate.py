@@ -252,8 +252,8 @@ def make_protocol(
                 sampled = run_best(k_sampled, sampled_episodes, config.episode_length, deterministic=False)
         return ProtocolResult(carry.state, metrics, scores, updates, best, episodes, sampled)
 
-    def protocol_fn(key: jax.Array, eta=None, sigma=None) -> ProtocolResult:
-        key = raw_key(key)
+    def protocol_fn(key: jax.Array, eta: jax.Array, sigma: jax.Array) -> ProtocolResult:
+        # jit_one_signature hands over the key as uint32[2] and η, σ as float32
         carry, records = jax.lax.scan(lambda c, i: chunk(c, key, i), init(key, eta, sigma), jnp.arange(num_chunks))
         return finish(carry, key, records)
 

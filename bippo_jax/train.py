@@ -353,6 +353,14 @@ def raw_key(key: jax.typing.ArrayLike) -> jax.Array:
     return key
 
 
+def setting_values(config: Config, eta=None, sigma=None) -> tuple[jax.Array, jax.Array]:
+    """(η, σ) of one run as float32 arrays; None takes the config's value."""
+    return (
+        jnp.asarray(config.eta if eta is None else eta, jnp.float32),
+        jnp.asarray(config.sigma if sigma is None else sigma, jnp.float32),
+    )
+
+
 def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] | None = None) -> Trainer:
     """Builds the jitted pieces ``init(key, eta=None, sigma=None) -> TrainState`` and
     ``run(state, n, first_update=None, num_active=None) -> (state after n more updates,
@@ -691,9 +699,10 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
 
     def init_state(key, eta=None, sigma=None) -> TrainState:
         k_params, k_mar, k_env, k_run = jax.random.split(raw_key(key), 4)
+        eta, sigma = setting_values(config, eta, sigma)
         setting = Corruption(
-            eta=jnp.asarray(config.eta if eta is None else eta, jnp.float32),
-            sigma=jnp.asarray(config.sigma if sigma is None else sigma, jnp.float32),
+            eta=eta,
+            sigma=sigma,
             mar=corruption.init_mar_coefficients(k_mar, obs_dim, action_dim),
             mechanism=config.mechanism,
         )
@@ -763,7 +772,7 @@ def make_train(
 def jit_one_signature(config: Config, fn: Callable[[jax.Array, jax.Array, jax.Array], Any]) -> Callable[..., Any]:
     """``fn(key, eta, sigma)`` jitted, behind ``call(key, eta=None, sigma=None)`` which gives it
     every spelling of its arguments as one: the key as uint32[2] (``raw_key``), η and σ as
-    float32 (None: the config's). ``call.program`` is the jitted ``fn``; ``call.lower`` lowers
+    float32 (``setting_values``; None: the config's). ``call.program`` is the jitted ``fn``; ``call.lower`` lowers
     ``call`` ahead of time. Works under ``jax.vmap`` and ``jax.jit`` like the bare jit.
     """
     program = jax.jit(fn)
@@ -772,9 +781,7 @@ def jit_one_signature(config: Config, fn: Callable[[jax.Array, jax.Array, jax.Ar
         # jit keys its compiled programs on the arguments' types: a Python float (weakly typed),
         # a float32 array and None are three, and so are the two spellings of a key, each a
         # compile of the whole program (BI's train_fn: 85-96 s on a GPU). Here they are one.
-        eta = jnp.asarray(config.eta if eta is None else eta, jnp.float32)
-        sigma = jnp.asarray(config.sigma if sigma is None else sigma, jnp.float32)
-        return program(raw_key(key), eta, sigma)
+        return program(raw_key(key), *setting_values(config, eta, sigma))
 
     call.lower = jax.jit(call).lower  # type: ignore[attr-defined]
     call.program = program  # type: ignore[attr-defined]
