@@ -376,6 +376,10 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
     ``progress_fn``, if given, is called on the host after every update with that
     update's metrics (numpy scalars; once per vmapped element) through
     ``jax.debug.callback``. Sizes are checked here, before anything is traced.
+
+    Each piece compiles once per shape, whatever the arguments' spelling: ``init`` goes
+    through ``jit_one_signature``, and ``run`` makes ``first_update`` and ``num_active``
+    int32. ``init.program`` and ``run.program`` are the jitted programs; ``.lower`` lowers.
     """
     validate(config)
     env = env_from_config(config)
@@ -740,12 +744,17 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
 
         return jax.lax.scan(slot_step, state, (jnp.arange(num_updates, dtype=jnp.int32), schedule))
 
-    return Trainer(
-        init=jax.jit(init_state),
-        run=jax.jit(run_updates, static_argnums=1),
-        agent=agent,
-        env=env,
-    )
+    run_program = jax.jit(run_updates, static_argnums=1)
+
+    def run(state: TrainState, num_updates: int, first_update=None, num_active=None):
+        # As in jit_one_signature: a Python int (weakly typed) and an int32 array are two jit
+        # signatures, each a compile of the whole update; here they are one (None stays None).
+        as_int32 = [None if x is None else jnp.asarray(x, jnp.int32) for x in (first_update, num_active)]
+        return run_program(state, num_updates, *as_int32)
+
+    run.program = run_program  # type: ignore[attr-defined]
+    run.lower = jax.jit(run, static_argnums=1).lower  # type: ignore[attr-defined]
+    return Trainer(init=jit_one_signature(config, init_state), run=run, agent=agent, env=env)
 
 
 def make_train(

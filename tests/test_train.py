@@ -17,6 +17,13 @@ from tests.jaxprs import equations
 
 ETAS = (0.0, 0.3)
 NUM_UPDATES = 30
+# A run too short to learn, for the tests of compiled signatures (cheap to compile).
+TINY = make_config(
+    dict(
+        env="inverted_pendulum", method="bi", eta=0.3, sigma=1.0, total_steps=256, num_envs=8,
+        unroll_length=32, seq_len=16, num_minibatches=2, update_epochs=1, eval_every=0,
+    )
+)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -152,13 +159,7 @@ def test_train_fn_compiles_once_for_every_spelling_of_its_arguments():
     key as ``PRNGKey`` or typed ``key``, run one compiled program with the same results: to
     jit each spelling is a signature of its own, which would compile the whole run again
     (BI's: 85-96 s on a GPU). ``lower`` takes the same arguments."""
-    config = make_config(
-        dict(
-            env="inverted_pendulum", method="bi", eta=0.3, sigma=1.0, total_steps=256, num_envs=8,
-            unroll_length=32, seq_len=16, num_minibatches=2, update_epochs=1, eval_every=0,
-        )
-    )  # fmt: skip
-    train_fn = make_train(config)
+    train_fn = make_train(TINY)
     first = train_fn(jax.random.PRNGKey(0), 0.3, 1.0)
     others = [
         train_fn(jax.random.key(0), np.float64(0.3), jnp.float32(1.0)),
@@ -169,6 +170,26 @@ def test_train_fn_compiles_once_for_every_spelling_of_its_arguments():
     for other in others:
         jax.tree.map(np.testing.assert_array_equal, other, first)
     assert isinstance(train_fn.lower(jax.random.key(0), 0.3), jax.stages.Lowered)  # ahead of time, as benchmarks do
+
+
+def test_trainer_pieces_compile_once_for_every_spelling_of_their_arguments():
+    """``Trainer.init`` as ``train_fn``; ``Trainer.run``'s ``first_update`` as a Python int, an
+    int32 array or a weakly typed ``jnp.asarray(0)``: three signatures to a bare jit (measured
+    before the fix: init 2 programs, run 3), each a compile of the whole update."""
+    from bippo_jax.train import make_trainer
+
+    trainer = make_trainer(TINY)
+    state = trainer.init(jax.random.PRNGKey(0))
+    spellings = [(jax.random.key(0), 0.3, jnp.float32(1)), (jax.random.PRNGKey(0), np.float64(0.3))]
+    for other in [trainer.init(*s) for s in spellings]:
+        jax.tree.map(np.testing.assert_array_equal, other, state)
+    assert trainer.init.program._cache_size() == 1
+    first = trainer.run(state, 1, 0)
+    others = [trainer.run(state, 1, jnp.int32(0)), trainer.run(state, 1, jnp.asarray(0))]
+    assert trainer.run.program._cache_size() == 1
+    for other in others:
+        jax.tree.map(np.testing.assert_array_equal, other, first)
+    assert isinstance(trainer.run.lower(state, 1, 0), jax.stages.Lowered)
 
 
 def test_jit_one_signature_gives_every_spelling_one_program_and_the_protocol_uses_it():
