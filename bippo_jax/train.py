@@ -744,16 +744,13 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
 
         return jax.lax.scan(slot_step, state, (jnp.arange(num_updates, dtype=jnp.int32), schedule))
 
-    run_program = jax.jit(run_updates, static_argnums=1)
-
-    def run(state: TrainState, num_updates: int, first_update=None, num_active=None):
+    def run_arguments(state: TrainState, num_updates: int, first_update=None, num_active=None):
         # As in jit_one_signature: a Python int (weakly typed) and an int32 array are two jit
         # signatures, each a compile of the whole update; here they are one (None stays None).
         as_int32 = [None if x is None else jnp.asarray(x, jnp.int32) for x in (first_update, num_active)]
-        return run_program(state, num_updates, *as_int32)
+        return (state, num_updates, *as_int32)
 
-    run.program = run_program  # type: ignore[attr-defined]
-    run.lower = jax.jit(run, static_argnums=1).lower  # type: ignore[attr-defined]
+    run = OneSignature(jax.jit(run_updates, static_argnums=1), run_arguments, static_argnums=(1,))
     return Trainer(init=jit_one_signature(config, init_state), run=run, agent=agent, env=env)
 
 
@@ -778,23 +775,44 @@ def make_train(
     return jit_one_signature(config, run)
 
 
-def jit_one_signature(config: Config, fn: Callable[[jax.Array, jax.Array, jax.Array], Any]) -> Callable[..., Any]:
+class OneSignature:
+    """A jitted ``program`` behind a call that first gives its arguments one spelling:
+    ``call(*args) = program(*canonical(*args))``. ``call.lower(*args)`` lowers the call ahead
+    of time. It works under ``jax.vmap`` and ``jax.jit`` as the bare jit does.
+
+    A class with ``__slots__``, not a function with attributes: ``jax.vmap`` (like every
+    ``functools.wraps``) copies a function's ``__dict__`` onto its wrapper, so a ``lower``
+    attribute would make ``jax.jit(jax.vmap(call)).lower(keys)`` lower the unbatched call.
+    """
+
+    __slots__ = ("program", "_canonical", "_static_argnums", "__weakref__")
+
+    def __init__(self, program: Callable[..., Any], canonical: Callable[..., tuple], static_argnums: tuple = ()):
+        self.program = program
+        self._canonical = canonical
+        self._static_argnums = static_argnums
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        return self.program(*self._canonical(*args, **kwargs))
+
+    def lower(self, *args: Any, **kwargs: Any) -> jax.stages.Lowered:
+        return jax.jit(self, static_argnums=self._static_argnums).lower(*args, **kwargs)
+
+
+def jit_one_signature(config: Config, fn: Callable[[jax.Array, jax.Array, jax.Array], Any]) -> OneSignature:
     """``fn(key, eta, sigma)`` jitted, behind ``call(key, eta=None, sigma=None)`` which gives it
     every spelling of its arguments as one: the key as uint32[2] (``raw_key``), η and σ as
-    float32 (``setting_values``; None: the config's). ``call.program`` is the jitted ``fn``; ``call.lower`` lowers
-    ``call`` ahead of time. Works under ``jax.vmap`` and ``jax.jit`` like the bare jit.
+    float32 (``setting_values``; None: the config's). ``call.program`` is the jitted ``fn``;
+    ``call.lower`` lowers ``call`` ahead of time (see ``OneSignature``).
     """
-    program = jax.jit(fn)
 
-    def call(key: jax.Array, eta: jax.Array | float | None = None, sigma: jax.Array | float | None = None):
+    def canonical(key: jax.Array, eta: jax.Array | float | None = None, sigma: jax.Array | float | None = None):
         # jit keys its compiled programs on the arguments' types: a Python float (weakly typed),
         # a float32 array and None are three, and so are the two spellings of a key, each a
         # compile of the whole program (BI's train_fn: 85-96 s on a GPU). Here they are one.
-        return program(raw_key(key), *setting_values(config, eta, sigma))
+        return (raw_key(key), *setting_values(config, eta, sigma))
 
-    call.lower = jax.jit(call).lower  # type: ignore[attr-defined]
-    call.program = program  # type: ignore[attr-defined]
-    return call
+    return OneSignature(jax.jit(fn), canonical)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -190,6 +190,9 @@ def test_trainer_pieces_compile_once_for_every_spelling_of_their_arguments():
     for other in others:
         jax.tree.map(np.testing.assert_array_equal, other, first)
     assert isinstance(trainer.run.lower(state, 1, 0), jax.stages.Lowered)
+    assert isinstance(
+        jax.jit(jax.vmap(trainer.init)).lower(jax.random.split(jax.random.PRNGKey(0), 2)), jax.stages.Lowered
+    )
 
 
 def test_jit_one_signature_gives_every_spelling_one_program_and_the_protocol_uses_it():
@@ -212,5 +215,16 @@ def test_jit_one_signature_gives_every_spelling_one_program_and_the_protocol_use
         assert product.dtype == jnp.float32 and float(product) == 0.5
     keys, products = jax.vmap(call, in_axes=(None, 0))(jax.random.key(1), jnp.asarray([0.25, 0.5]))
     np.testing.assert_array_equal(products, [0.5, 1.0])
+    # Lowered ahead of time under vmap, as the benchmarks' seeds and the sweep's probe do (a
+    # ``lower`` attribute on a function would be copied onto vmap's wrapper and lower the
+    # unbatched call: "got uint32[3, 2]").
+    seeds = jax.random.split(jax.random.PRNGKey(1), 3)
+    keys, products = (
+        jax.jit(jax.vmap(call))
+        .lower(seeds, jnp.ones(3), jnp.full(3, 0.5))
+        .compile()(seeds, jnp.ones(3), jnp.full(3, 0.5))
+    )
+    np.testing.assert_array_equal(keys, seeds)
+    np.testing.assert_array_equal(products, [0.5, 0.5, 0.5])
     protocol = make_protocol(make_config(dict(env="inverted_pendulum", eval_every=1, total_steps=256, num_envs=8)))
     assert protocol.run.program is not None  # built, not compiled: the protocol goes through the wrapper
