@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# Issue 5: BI's train_fn compile under the levers not yet measured on a GPU (README.md,
-# "On the GPU"): the two flag sets, each in a process of its own beside the base flags
-# (benchmarks.compile_flags), then Brax's reset (kinematic_reset=false) under the base flags.
+# Issue 5: BI's train_fn compile under the compile levers (README.md, "On the GPU"): the base
+# flags (the library's GPU defaults, since session 35 with one compile thread per core) beside
+# `xla_default` (--xla_gpu_force_compilation_parallelism=0: XLA's own choice, the default before),
+# each in a process of its own (benchmarks.compile_flags), then Brax's reset
+# (kinematic_reset=false) under the base flags. Session 35 measured it on an H100 host:
+# results/compile-levers-h100-2026-12-22/ (`par16` 0.31x, `cheap_llvm` no effect, Brax's reset +7.5 s).
 # Compile only (--parts train_fn): nothing runs on the device, so this can share a machine
 # with a sweep's training. Its compile times then share the host's cores with the sweep's
 # processes: compare them within the call, not with other calls.
@@ -36,8 +39,7 @@ BASE=--xla_gpu_autotune_level=0
 echo "levers start $(elapsed) s" >"$OUT/levers.txt"
 timeout $((BUDGET - 20 - $(elapsed))) python3 -u -m benchmarks.compile_flags --methods bi:model_epochs=1 --parts train_fn \
   $SIZE --out "$WORK" --lanes 1 --timeout 140 --base=$BASE \
-  --set par16=--xla_gpu_force_compilation_parallelism=16 \
-  --set cheap_llvm=--xla_llvm_disable_expensive_passes=true >"$WORK/call.log" 2>&1
+  --set xla_default=--xla_gpu_force_compilation_parallelism=0 >"$WORK/call.log" 2>&1
 echo "flag sets done $(elapsed) s (rc $?)" >>"$OUT/levers.txt"
 if [ "$(elapsed)" -lt $((BUDGET - 130)) ]; then  # a compile takes 85-100 s on the GPU hosts so far
   XLA_FLAGS=$BASE timeout $((BUDGET - 10 - $(elapsed))) python3 -u -m benchmarks.compile_probe \

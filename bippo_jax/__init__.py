@@ -45,7 +45,7 @@ if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
         )
 
 
-# GPU compile defaults (issue 5; benchmarks/README.md, session 25). On an H100, BI-PPO's
+# GPU compile defaults (issue 5; benchmarks/README.md, sessions 25 and 35). On an H100, BI-PPO's
 # train_fn at the headline layout (Ant, 4096 envs, model_epochs=1, autotune 0) compiled in
 # 48.0 s instead of 67.0 s with both, and ran at 459,926 instead of 415,303 steps/s:
 # - XLA compiles matrix products as Triton gemm fusions by default, each its own Triton -> LLVM
@@ -54,11 +54,28 @@ if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
 # - JAX lowers every threefry hash on the GPU as 20 unrolled rounds, inlined at each of the
 #   program's ~30 call sites; the kernel lowering makes each one custom call computing the same
 #   bits (alone: compile x0.86).
-# Neither changes a CPU program or any number a program computes but through XLA's choice of
-# matrix-product kernels. XLA reads XLA_FLAGS when JAX starts its backends, so the flag is added
-# to the environment here, before that; a setting of either the user made (in XLA_FLAGS or as
-# JAX_THREEFRY_GPU_KERNEL_LOWERING) wins, and BIPPO_JAX_GPU_DEFAULTS=0 leaves both alone.
-GPU_XLA_FLAGS = {"xla_gpu_enable_triton_gemm": "false"}
+# - XLA's GPU backend code-generates the optimized program as one LLVM module on one thread; the
+#   parallelism flag splits it and compiles the parts on that many threads, one per core this
+#   process may use (session 35, an H100 host of 16 cores, compile only: 37.2 s -> 11.5 s with
+#   16, the same 23,751 HLO instructions; every kernel is still compiled alone, from the same HLO).
+# None changes a CPU program or any number a program computes but through XLA's choice of
+# matrix-product kernels. XLA reads XLA_FLAGS when JAX starts its backends, so the flags are added
+# to the environment here, before that; a setting of any the user made (in XLA_FLAGS or as
+# JAX_THREEFRY_GPU_KERNEL_LOWERING) wins, and BIPPO_JAX_GPU_DEFAULTS=0 leaves them all alone.
+
+
+def _usable_cores() -> int:
+    """The cores this process may run on (its affinity where the OS has one, else all)."""
+    try:
+        return max(len(_os.sched_getaffinity(0)), 1)
+    except AttributeError:  # macOS, Windows
+        return _os.cpu_count() or 1
+
+
+GPU_XLA_FLAGS = {
+    "xla_gpu_enable_triton_gemm": "false",
+    "xla_gpu_force_compilation_parallelism": str(_usable_cores()),
+}
 GPU_DEFAULTS_VARIABLE = "BIPPO_JAX_GPU_DEFAULTS"
 
 
@@ -88,8 +105,8 @@ def _apply_gpu_defaults() -> None:
         _os.environ["XLA_FLAGS"] = " ".join([*added, user_flags]).strip()
     elif added and _jax.default_backend() == "gpu":  # too late for XLA_FLAGS; only a GPU cares
         _warnings.warn(
-            f"bippo_jax was imported after JAX started its backends, so its GPU compile default "
-            f"{' '.join(added)} does not apply; import bippo_jax first, or set it in XLA_FLAGS",
+            f"bippo_jax was imported after JAX started its backends, so its GPU compile defaults "
+            f"{' '.join(added)} do not apply; import bippo_jax first, or set them in XLA_FLAGS",
             RuntimeWarning,
             stacklevel=3,
         )

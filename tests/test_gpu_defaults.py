@@ -20,6 +20,9 @@ print(json.dumps({"xla_flags": os.environ.get("XLA_FLAGS", ""),
                   "threefry": jax.config.jax_threefry_gpu_kernel_lowering}))
 """
 VARIABLES = ("XLA_FLAGS", "JAX_THREEFRY_GPU_KERNEL_LOWERING", "BIPPO_JAX_GPU_DEFAULTS")
+# One compile thread per core the test process (and so its child) may run on.
+PARALLEL_FLAG = f"--xla_gpu_force_compilation_parallelism={len(os.sched_getaffinity(0))}"
+DEFAULT_FLAGS = f"--xla_gpu_enable_triton_gemm=false {PARALLEL_FLAG}"
 
 
 def read_back(**environment: str) -> dict:
@@ -34,24 +37,29 @@ def read_back(**environment: str) -> dict:
 @pytest.mark.parametrize(
     "environment, flags, threefry",
     [
-        ({}, "--xla_gpu_enable_triton_gemm=false", True),
+        ({}, DEFAULT_FLAGS, True),
         # The user's flags are kept, after the default.
         (
             {"XLA_FLAGS": "--xla_cpu_enable_fast_math=false"},
-            "--xla_gpu_enable_triton_gemm=false --xla_cpu_enable_fast_math=false",
+            DEFAULT_FLAGS + " --xla_cpu_enable_fast_math=false",
             True,
         ),
         # A flag whose name merely contains the default's is another flag: the default stays.
         (
             {"XLA_FLAGS": "--xla_gpu_enable_triton_gemm_any=true"},
-            "--xla_gpu_enable_triton_gemm=false --xla_gpu_enable_triton_gemm_any=true",
+            DEFAULT_FLAGS + " --xla_gpu_enable_triton_gemm_any=true",
             True,
         ),
-        # A choice the user made wins.
+        # A choice the user made wins; the defaults they did not set are still added.
         (
             {"XLA_FLAGS": "--xla_gpu_enable_triton_gemm=true", "JAX_THREEFRY_GPU_KERNEL_LOWERING": "0"},
-            "--xla_gpu_enable_triton_gemm=true",
+            f"{PARALLEL_FLAG} --xla_gpu_enable_triton_gemm=true",
             False,
+        ),
+        (
+            {"XLA_FLAGS": "--xla_gpu_force_compilation_parallelism=3"},
+            "--xla_gpu_enable_triton_gemm=false --xla_gpu_force_compilation_parallelism=3",
+            True,
         ),
         # And the defaults can be switched off as a whole.
         ({"BIPPO_JAX_GPU_DEFAULTS": "0"}, "", False),
