@@ -54,8 +54,8 @@ if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
 # - JAX lowers every threefry hash on the GPU as 20 unrolled rounds, inlined at each of the
 #   program's ~30 call sites; the kernel lowering makes each one custom call computing the same
 #   bits (alone: compile x0.86).
-# - XLA's GPU backend code-generates the optimized program as one LLVM module on one thread; the
-#   parallelism flag splits it and compiles the parts on that many threads, one per core this
+# - XLA's GPU backend did not split this program's code generation over the host's cores on its
+#   own; the parallelism flag splits its LLVM module and compiles the parts on that many threads, one per core this
 #   process may use (session 35, an H100 host of 16 cores, compile only: 37.2 s -> 11.5 s with
 #   16, the same 23,751 HLO instructions; every kernel is still compiled alone, from the same HLO).
 # None changes a CPU program or any number a program computes but through XLA's choice of
