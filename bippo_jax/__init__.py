@@ -47,7 +47,7 @@ if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
 
 # GPU compile defaults (issue 5; benchmarks/README.md, sessions 25 and 35). On an H100, BI-PPO's
 # train_fn at the headline layout (Ant, 4096 envs, model_epochs=1, autotune 0) compiled in
-# 48.0 s instead of 67.0 s with both, and ran at 459,926 instead of 415,303 steps/s:
+# 48.0 s instead of 67.0 s with the first two, and ran at 459,926 instead of 415,303 steps/s:
 # - XLA compiles matrix products as Triton gemm fusions by default, each its own Triton -> LLVM
 #   -> PTX compile; with Triton gemm off they go to cuBLAS, which needs no code generation
 #   (alone: compile x0.82 on a shared host).
@@ -55,9 +55,9 @@ if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
 #   program's ~30 call sites; the kernel lowering makes each one custom call computing the same
 #   bits (alone: compile x0.86).
 # - XLA's GPU backend did not split this program's code generation over the host's cores on its
-#   own; the parallelism flag splits its LLVM module and compiles the parts on that many threads, one per core this
-#   process may use (session 35, an H100 host of 16 cores, compile only: 37.2 s -> 11.5 s with
-#   16, the same 23,751 HLO instructions; every kernel is still compiled alone, from the same HLO).
+#   own; the parallelism flag splits its LLVM module and compiles the parts on that many threads,
+#   one per core this process may use (session 35, an H100 host of 16 cores, compile only:
+#   37.2 s -> 11.5 s with 16, the same 23,751 HLO instructions; steps/s under it not measured).
 # None changes a CPU program or any number a program computes but through XLA's choice of
 # matrix-product kernels. XLA reads XLA_FLAGS when JAX starts its backends, so the flags are added
 # to the environment here, before that; a setting of any the user made (in XLA_FLAGS or as
