@@ -41,7 +41,7 @@ timeout $((BUDGET - 20 - $(elapsed))) python3 -u -m benchmarks.compile_flags --m
   $SIZE --out "$WORK" --lanes 1 --timeout 140 --base=$BASE \
   --set xla_default=--xla_gpu_force_compilation_parallelism=0 >"$WORK/call.log" 2>&1
 echo "flag sets done $(elapsed) s (rc $?)" >>"$OUT/levers.txt"
-if [ "$(elapsed)" -lt $((BUDGET - 130)) ]; then  # a compile takes 85-100 s on the GPU hosts so far
+if [ "$(elapsed)" -lt $((BUDGET - 130)) ]; then  # a compile took 37-100 s on the GPU hosts so far (session 35: 44.7 s for this one)
   XLA_FLAGS=$BASE timeout $((BUDGET - 10 - $(elapsed))) python3 -u -m benchmarks.compile_probe \
     --methods bi:model_epochs=1:kinematic_reset=false --parts train_fn $SIZE --out "$WORK/brax_reset.json" \
     >"$WORK/brax_reset.log" 2>&1

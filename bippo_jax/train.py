@@ -701,9 +701,9 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         )
         return new_state, metrics
 
-    def init_state(key, eta=None, sigma=None) -> TrainState:
-        k_params, k_mar, k_env, k_run = jax.random.split(raw_key(key), 4)
-        eta, sigma = setting_values(config, eta, sigma)
+    def init_state(key: jax.Array, eta: jax.Array, sigma: jax.Array) -> TrainState:
+        # jit_one_signature hands over the key as uint32[2] and η, σ as float32
+        k_params, k_mar, k_env, k_run = jax.random.split(key, 4)
         setting = Corruption(
             eta=eta,
             sigma=sigma,
