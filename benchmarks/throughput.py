@@ -26,7 +26,9 @@ with JAX's persistent compilation cache in a fresh folder of this process unless
   learned b̃_1, masked Kalman update, log-likelihood, Σ features) on random inputs of the
   trainer's shapes: one rollout's filtering (num_envs × unroll_length steps, forward) and
   one update's re-filtering (update_epochs × num_minibatches gradients of the model loss
-  over the trainer's minibatch of sequences). Steps/s = filtered steps / s.
+  over the trainer's minibatch of sequences). Steps/s = filtered steps / s. A BI row whose
+  spec changes the filter (``bi:kalman_update=sequential``) brings rows of its own, named
+  with the same overrides (``bi_filter_rollout:kalman_update=sequential``).
 - BI's ``filter_share`` = (filter rollout time + filter update time) / BI's time per update
   (a ``bi:model_epochs=k`` row re-filters in k of the update_epochs epochs: its update time × k / update_epochs);
   ``filter_share_vs_ref`` = 1 − steps/s(bi) / steps/s(ref), ref = ``zero`` if measured
@@ -73,6 +75,10 @@ from benchmarks.measure import (
 from bippo_jax.config import METHOD_NAMES
 
 SUITES = ("headline", "envs", "dims", "seeds")
+# Overrides that change when the update re-filters but not one re-filtering's work, which the
+# filter rows time: a BI row with only these shares the plain ``bi`` filter rows (its share
+# scales them by its re-filtered epochs); any other override gets filter rows of its own.
+SCHEDULE_KEYS = ("model_epochs", "refilter")
 DEFAULT_METHODS = "ppo,fa,ei,dr,bi"
 DEFAULT_SWEEP_METHODS = "ppo,bi"
 
@@ -143,14 +149,21 @@ class Bench:
             return []
         return self._get(("brax_ppo", env, num_envs), lambda: measure_brax(self.sizes, env, num_envs))
 
-    def bi_filter(self, env: str, num_envs: int, obs_dim: int | None = None) -> list[dict]:
+    def bi_filter(self, env: str, num_envs: int, obs_dim: int | None = None, method: str = "bi") -> list[dict]:
+        """BI's filter rows under ``method``'s filter settings (``filter_spec``), measured once each."""
+        spec = filter_spec(method)
+
         def measure():
-            config = trainer_config(self.sizes, "bi", env, num_envs)
+            config = trainer_config(self.sizes, spec, env, num_envs)
             task_dim, action_dim = env_dims(env, config.episode_length)
             label = env if obs_dim is None else "synthetic"
-            return measure_filter(config, obs_dim or task_dim, action_dim, label)
+            rows = measure_filter(config, obs_dim or task_dim, action_dim, label)
+            for r in rows:  # bi_filter_rollout:kalman_update=sequential for a spec's own rows
+                r["name"] += spec[len("bi") :]
+                r["filter_spec"] = spec
+            return rows
 
-        return self._get(("bi_filter", env, num_envs, obs_dim), measure)
+        return self._get(("bi_filter", env, num_envs, obs_dim, spec), measure)
 
     def lookup(self, kind: str, **match) -> dict | None:
         for rows in self.memo.values():
@@ -167,8 +180,8 @@ class Bench:
         self.brax_ppo(env, n)
         for method in self.methods:
             self.trainer(method, env, n)
-            if parse_method(method)[0] == "bi":  # measured once, for every BI row's filter share
-                self.bi_filter(env, n)
+            if parse_method(method)[0] == "bi":  # measured once per filter_spec, for BI rows' filter shares
+                self.bi_filter(env, n, method=method)
 
     def envs(self) -> None:
         for n in self.sizes.num_envs_list:
@@ -212,7 +225,9 @@ class Bench:
     def _filter_share(self, bi: dict) -> dict:
         share = {}
         match = dict(env=bi["env"], num_envs=bi["num_envs"], obs_dim=bi["obs_dim"])
-        rollout, update = self.lookup("bi_filter_rollout", **match), self.lookup("bi_filter_update", **match)
+        suffix = filter_spec(bi["name"])[len("bi") :]  # the filter rows of this row's own filter settings
+        rollout = self.lookup("bi_filter_rollout" + suffix, **match)
+        update = self.lookup("bi_filter_update" + suffix, **match)
         # the isolated filter rows re-filter per minibatch (refilter=minibatch), in each of
         # update_epochs epochs; with model_epochs = k > 0 the update re-filters in k epochs
         if rollout and update and bi["config"]["refilter"] == "minibatch":
@@ -227,6 +242,13 @@ class Bench:
                 share["filter_share_ref"] = ref_name
                 break
         return share
+
+
+def filter_spec(method: str) -> str:
+    """``bi:model_epochs=1:kalman_update=sequential`` -> ``bi:kalman_update=sequential``: the
+    part of a BI row's spec that its filter rows run under (all but ``SCHEDULE_KEYS``)."""
+    name, overrides = parse_method(method)
+    return ":".join([name, *(f"{k}={v}" for k, v in overrides.items() if k not in SCHEDULE_KEYS)])
 
 
 def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, Sizes]:

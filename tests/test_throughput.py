@@ -121,7 +121,28 @@ def test_filter_share_of_a_model_epochs_row_counts_its_refiltered_epochs():
     config = dict(num_envs=8, unroll_length=10, update_epochs=4, refilter="minibatch")
     for model_epochs, filter_s in ((0, 0.1 + 0.8), (1, 0.1 + 0.2)):
         bi = dict(where, steps_per_s=80.0, config=config | dict(model_epochs=model_epochs))  # 1 s per update
+        bi["name"] = f"bi:model_epochs={model_epochs}"
         assert bench._filter_share(bi)["filter_share"] == pytest.approx(filter_s)
+
+
+def test_a_bi_row_that_changes_the_filter_gets_filter_rows_of_its_own():
+    """``bi:kalman_update=sequential`` times its own filter rows and its share reads them, not the
+    default form's; schedule-only overrides (model_epochs, refilter) share the plain rows."""
+    assert throughput.filter_spec("bi:model_epochs=1:kalman_update=sequential") == "bi:kalman_update=sequential"
+    assert throughput.filter_spec("bi:refilter=epoch") == throughput.filter_spec("bi") == "bi"
+    bench = throughput.Bench(throughput.TINY_SIZES, ["bi"], brax=False, time_budget=None)
+    where = dict(env="ant", num_envs=8, obs_dim=27)
+    bench.memo[("bi_filter",)] = [
+        dict(name="bi_filter_rollout", run_s=0.1, **where),
+        dict(name="bi_filter_update", run_s=0.8, config={"update_epochs": 4}, **where),
+    ]
+    bench.memo[("bi_filter", "sequential")] = [
+        dict(name="bi_filter_rollout:kalman_update=sequential", run_s=0.2, **where),
+        dict(name="bi_filter_update:kalman_update=sequential", run_s=0.4, config={"update_epochs": 4}, **where),
+    ]
+    config = dict(num_envs=8, unroll_length=10, update_epochs=4, refilter="minibatch", model_epochs=0)
+    bi = dict(where, name="bi:kalman_update=sequential", steps_per_s=80.0, config=config)  # 1 s per update
+    assert bench._filter_share(bi)["filter_share"] == pytest.approx(0.2 + 0.4)
 
 
 def test_compile_probe_names_a_bad_override_before_compiling():
@@ -260,11 +281,13 @@ def test_suites_measure_the_sweep_methods_and_any_bi_row_brings_the_filter_rows(
     )
     asked = []
     bench.trainer = lambda method, env, n, seeds=1: asked.append(("trainer", method, env, n, seeds))
-    bench.bi_filter = lambda env, n, dim=None: asked.append(("filter", env, n, dim))
+    bench.bi_filter = lambda env, n, dim=None, method="bi": asked.append(("filter", env, n, dim, method))
     bench.ceiling = bench.ceilings = lambda env, n: asked.append(("ceiling", env, n))
     bench.brax_ppo = lambda env, n: None
     bench.headline()
-    assert [a for a in asked if a[0] == "filter"] == [("filter", sizes.env, sizes.num_envs, None)] * 2
+    assert [a for a in asked if a[0] == "filter"] == [
+        ("filter", sizes.env, sizes.num_envs, None, m) for m in ("bi:model_epochs=1", "bi")
+    ]
     asked.clear()
     bench.envs()
     assert [a[1] for a in asked if a[0] == "trainer"] == ["ppo", "bi:model_epochs=1"] * len(sizes.num_envs_list)
