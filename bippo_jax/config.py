@@ -140,7 +140,8 @@ class Config:
         current parameters; ``epoch`` does the same filtering work in one batched pass
         instead of num_minibatches sequential ones. ``dr``/``adr`` train through their
         state and always unroll each minibatch's sequences.
-      model_epochs: 0 (the paper's Algorithm 1): every gradient step minimizes the whole J,
+      model_epochs: 0 (the paper's Algorithm 1; BI's default but in the ``gpu`` preset, which
+        sets 1 for ``bi``): every gradient step minimizes the whole J,
         re-filtering its sequences with the current model. k ≥ 1: the update is split in
         two phases with their own Adam states. First the actor-critic's update_epochs on
         −L^policy + λv L^value − c_H H alone, on the policy inputs the rollout computed
@@ -360,6 +361,21 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     ),
 }
 
+# A preset's values for one method, applied over the preset's own and under the user's keys.
+# gpu, bi: the update in two phases (model_epochs=1) instead of Algorithm 1's joint update
+# (model_epochs=0, the paper preset's). The joint update re-filters every minibatch of every
+# epoch (4 x 32 sequential re-filterings per update against 32), and on an H100 (session 36,
+# benchmarks/results/headline-h100-2026-12-22) it ran at 0.45x Brax's PPO against 0.74x.
+# Neither a Cholesky-free filter nor CUDA graphs over its loops moved it (0.53x and 0.44x its
+# speed). It learned no worse: Ant to 20M steps 797 against 688 (H200, one seed each,
+# experiments/results/ant_reference_v10); CPU inverted_double_pendulum over 4 seeds, η > 0,
+# reward 901 against 875, imputation MSE 0.0058 against 0.0112, ±2σ coverage 0.95 against
+# 0.85 (experiments/results/cpu_model_epochs). The sweep's layouts, on the paper preset,
+# keep the joint update.
+_PRESET_METHOD_VALUES: dict[str, dict[str, dict[str, Any]]] = {
+    "gpu": {"bi": dict(model_epochs=1)},
+}
+
 
 def _field_types() -> dict[str, type]:
     return {f.name: f.type for f in dataclasses.fields(Config)}
@@ -413,7 +429,9 @@ def make_config(overrides: dict[str, Any] | None = None) -> Config:
     """Builds and validates a Config from a preset and explicit overrides.
 
     ``overrides`` may hold strings (from the command line) or typed values. The preset
-    (``preset=`` key, default ``cpu``) is applied first, then the other overrides.
+    (``preset=`` key, default ``cpu``) is applied first, then its values for the method
+    (``_PRESET_METHOD_VALUES``: the ``gpu`` preset's ``model_epochs=1`` for ``bi``), then
+    the other overrides.
     """
     overrides = dict(overrides or {})
     types = _field_types()
@@ -429,9 +447,18 @@ def make_config(overrides: dict[str, Any] | None = None) -> Config:
     if preset not in PRESETS:
         raise ConfigError(f"preset={preset!r} is unknown; allowed: {', '.join(PRESETS)}")
     preset = _resolve_preset(preset)
-    values = {**_PRESET_VALUES[preset], **typed, "preset": preset}
+    method = typed.get("method", _PRESET_VALUES[preset].get("method", Config.method))
+    for_method = {k: v for k, v in _PRESET_METHOD_VALUES.get(preset, {}).get(method, {}).items() if k not in typed}
+    values = {**_PRESET_VALUES[preset], **for_method, **typed, "preset": preset}
     config = Config(**values)
-    validate(config)
+    try:
+        validate(config)
+    except ConfigError as e:
+        named = [f"{k}={v!r}" for k, v in for_method.items() if f"{k}=" in str(e)]
+        if named:  # the user did not set it: say where it came from
+            origin = f"{', '.join(named)} is the {preset} preset's value for method={method!r}"
+            raise ConfigError(f"{e} ({origin})") from None
+        raise
     return config
 
 

@@ -108,3 +108,25 @@ def test_model_epochs_must_be_a_non_negative_integer():
     with pytest.raises(ConfigError, match=r"model_epochs=-1: must be an integer >= 0"):
         make_config(BASE | dict(model_epochs=-1))
     assert make_config(BASE | {"model_epochs": "2"}).model_epochs == 2  # the command line's strings
+
+
+def test_the_gpu_preset_runs_bi_in_two_phases_and_every_other_setup_jointly():
+    """The gpu preset's value for ``bi`` (its throughput default, benchmarks/README.md):
+    model_epochs=1 for bi alone, under the user's own value; the paper and cpu presets and the
+    other methods keep Algorithm 1's joint update, and dr/adr stay valid on the gpu preset."""
+    assert make_config({"preset": "gpu"}).model_epochs == 1
+    assert make_config({"preset": "gpu", "method": "bi", "model_epochs": "0"}).model_epochs == 0
+    assert make_config({"preset": "gpu", "model_epochs": 2}).model_epochs == 2
+    for method in ("ei", "fa", "dr", "adr", "ppo"):
+        assert make_config({"preset": "gpu", "method": method}).model_epochs == 0, method
+    assert make_config({"preset": "paper"}).model_epochs == 0
+    assert make_config({}).model_epochs == 0
+    saved = make_config({"preset": "gpu"}).to_dict()  # a saved config rebuilds as it was
+    assert make_config(saved).model_epochs == 1
+    assert make_config({**saved, "model_epochs": 0}).model_epochs == 0
+
+
+def test_a_conflict_with_the_presets_model_epochs_says_where_the_value_came_from():
+    origin = r"set model_epochs=0 \(model_epochs=1 is the gpu preset's value for method='bi'\)"
+    with pytest.raises(ConfigError, match=origin):
+        make_config({"preset": "gpu", "share_first_layer": True, "model_hidden_size": 0})
