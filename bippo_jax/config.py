@@ -140,8 +140,8 @@ class Config:
         current parameters; ``epoch`` does the same filtering work in one batched pass
         instead of num_minibatches sequential ones. ``dr``/``adr`` train through their
         state and always unroll each minibatch's sequences.
-      model_epochs: 0 (the paper's Algorithm 1; BI's default but in the ``gpu`` preset, which
-        sets 1 for ``bi``): every gradient step minimizes the whole J,
+      model_epochs: 0 (the paper's Algorithm 1, the default; the ``gpu`` preset sets 1 for
+        ``bi``): every gradient step minimizes the whole J,
         re-filtering its sequences with the current model. k ≥ 1: the update is split in
         two phases with their own Adam states. First the actor-critic's update_epochs on
         −L^policy + λv L^value − c_H H alone, on the policy inputs the rollout computed
