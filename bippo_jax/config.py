@@ -367,11 +367,14 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
 # epoch (4 x 32 sequential re-filterings per update against 32), and on an H100 (session 36,
 # benchmarks/results/headline-h100-2026-12-22) it ran at 0.45x Brax's PPO against 0.74x.
 # Neither a Cholesky-free filter nor CUDA graphs over its loops moved it (0.53x and 0.44x its
-# speed). It learned no worse: Ant to 20M steps 797 against 688 (H200, one seed each,
-# experiments/results/ant_reference_v10); CPU inverted_double_pendulum over 4 seeds, η > 0,
-# reward 901 against 875, imputation MSE 0.0058 against 0.0112, ±2σ coverage 0.95 against
-# 0.85 (experiments/results/cpu_model_epochs). The sweep's layouts, on the paper preset,
-# keep the joint update.
+# speed). In reward no task's seeds separate the two: Ant to 20M steps 797 against 688 (H200,
+# one seed each, experiments/results/ant_reference_v10); CPU inverted_double_pendulum, 4 seeds,
+# η > 0, 901 against 875 (experiments/results/cpu_model_epochs); CPU Hopper, 4 seeds, 819k
+# steps, 827 against 995, joint ahead in 4 of 8 pairs (experiments/results/
+# cpu_model_epochs_hopper). Its belief's ±2σ coverage is higher in all 16 corrupted pairs of
+# the two CPU tasks (0.95 against 0.85, 0.86 against 0.77); its imputation MSE is half the
+# joint update's on IDP and 1.6x on Hopper. The sweep's layouts, on the paper preset, keep
+# the joint update.
 _PRESET_METHOD_VALUES: dict[str, dict[str, dict[str, Any]]] = {
     "gpu": {"bi": dict(model_epochs=1)},
 }
