@@ -158,8 +158,8 @@ class Bench:
             task_dim, action_dim = env_dims(env, config.episode_length)
             label = env if obs_dim is None else "synthetic"
             rows = measure_filter(config, obs_dim or task_dim, action_dim, label)
-            for r in rows:  # bi_filter_rollout:kalman_update=sequential for a spec's own rows
-                r["name"] += spec[len("bi") :]
+            for r in rows:
+                r["name"] = filter_row_name(r["name"], spec)
                 r["filter_spec"] = spec
             return rows
 
@@ -225,9 +225,8 @@ class Bench:
     def _filter_share(self, bi: dict) -> dict:
         share = {}
         match = dict(env=bi["env"], num_envs=bi["num_envs"], obs_dim=bi["obs_dim"])
-        suffix = filter_spec(bi["name"])[len("bi") :]  # the filter rows of this row's own filter settings
-        rollout = self.lookup("bi_filter_rollout" + suffix, **match)
-        update = self.lookup("bi_filter_update" + suffix, **match)
+        rollout = self.lookup(filter_row_name("bi_filter_rollout", bi["name"]), **match)
+        update = self.lookup(filter_row_name("bi_filter_update", bi["name"]), **match)
         # the isolated filter rows re-filter per minibatch (refilter=minibatch), in each of
         # update_epochs epochs; with model_epochs = k > 0 the update re-filters in k epochs
         if rollout and update and bi["config"]["refilter"] == "minibatch":
@@ -249,6 +248,12 @@ def filter_spec(method: str) -> str:
     part of a BI row's spec that its filter rows run under (all but ``SCHEDULE_KEYS``)."""
     name, overrides = parse_method(method)
     return ":".join([name, *(f"{k}={v}" for k, v in overrides.items() if k not in SCHEDULE_KEYS)])
+
+
+def filter_row_name(kind: str, method: str) -> str:
+    """The name of a filter row (``bi_filter_rollout``) timed under ``method``'s filter settings:
+    ``bi_filter_rollout:kalman_update=sequential`` for ``bi:model_epochs=1:kalman_update=sequential``."""
+    return kind + filter_spec(method)[len("bi") :]
 
 
 def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, Sizes]:

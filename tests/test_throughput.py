@@ -130,6 +130,7 @@ def test_a_bi_row_that_changes_the_filter_gets_filter_rows_of_its_own():
     default form's; schedule-only overrides (model_epochs, refilter) share the plain rows."""
     assert throughput.filter_spec("bi:model_epochs=1:kalman_update=sequential") == "bi:kalman_update=sequential"
     assert throughput.filter_spec("bi:refilter=epoch") == throughput.filter_spec("bi") == "bi"
+    assert throughput.filter_row_name("bi_filter_update", "bi:model_epochs=1") == "bi_filter_update"
     bench = throughput.Bench(throughput.TINY_SIZES, ["bi"], brax=False, time_budget=None)
     where = dict(env="ant", num_envs=8, obs_dim=27)
     bench.memo[("bi_filter",)] = [
