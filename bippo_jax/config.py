@@ -34,6 +34,7 @@ PRESETS = ("auto", "cpu", "paper", "gpu")
 POLICIES = ("gaussian", "tanh_gaussian")  # bippo_jax.policy.POLICIES (config imports no JAX)
 ACTIVATIONS = ("tanh", "swish")  # bippo_jax.networks.ACTIVATIONS
 REFILTER = ("minibatch", "epoch")
+LR_SCHEDULES = ("constant", "linear")
 ACTOR_CRITIC_INITS = ("orthogonal", "lecun_uniform")  # bippo_jax.networks.INITS
 ADVANTAGE_ESTIMATORS = ("gae", "brax")  # bippo_jax.losses.gae's estimator=
 ADVANTAGE_RECOMPUTE = ("never", "epoch", "minibatch")
@@ -104,6 +105,10 @@ class Config:
       (λv), model_coef (λp), reward_scaling (rewards are multiplied by it), max_grad_norm
       (each of J's two parts, the actor-critic's and the imputer's, has its gradient
       clipped to this global norm on its own; ``inf`` = none).
+      lr_schedule: ``constant`` (learning_rate throughout) or ``linear``: update u = 0, 1, …
+        of num_updates steps with α_u = learning_rate · (1 − u / num_updates), constant
+        within an update and reaching learning_rate / num_updates at the last one, as
+        Baselines' ppo2 anneals its MuJoCo runs (``lr=lambda f: 3e-4 * f``, f = 1 − u / U).
       normalize_rewards: divide rewards by the running std of the discounted return
         (OpenAI Baselines' VecNormalize, which the paper's PPO used).
       normalize_observations: running mean/std over *observed* entries only.
@@ -211,6 +216,7 @@ class Config:
     model_hidden_size: int = 0
 
     learning_rate: float = 3e-4
+    lr_schedule: str = "constant"
     adam_eps: float = 1e-5
     max_grad_norm: float = 0.5
     gamma: float = 0.99
@@ -529,6 +535,7 @@ def validate(config: Config) -> None:
     _choice("activation", c.activation, ACTIVATIONS)
     _choice("actor_critic_init", c.actor_critic_init, ACTOR_CRITIC_INITS)
     _choice("refilter", c.refilter, REFILTER)
+    _choice("lr_schedule", c.lr_schedule, LR_SCHEDULES)
     _choice("advantage_estimator", c.advantage_estimator, ADVANTAGE_ESTIMATORS)
     _choice("recompute_advantages", c.recompute_advantages, ADVANTAGE_RECOMPUTE)
     _choice("predict_covariance", c.predict_covariance, PREDICT_COVARIANCE)

@@ -139,9 +139,23 @@ def make_agent(config: Config, obs_dim: int, action_dim: int) -> Agent:
     return Agent(imputer=make_imputer(config), actor_critic=actor_critic, obs_dim=obs_dim, action_dim=action_dim)
 
 
-def make_optimizer(config: Config) -> optax.GradientTransformation:
-    """Adam; gradient clipping (``max_grad_norm``) happens per term of J in ``gradients``."""
-    return optax.adam(config.learning_rate, eps=config.adam_eps)
+def make_optimizer(config: Config, steps_per_update: int) -> optax.GradientTransformation:
+    """Adam at ``config.lr_schedule``'s step size; gradient clipping (``max_grad_norm``)
+    happens per term of J in ``gradients``.
+
+    ``linear``: α = learning_rate · (1 − u / num_updates) in update u = ⌊n / steps_per_update⌋,
+    n the gradient steps this Adam state has taken (Baselines' ppo2 anneal, held constant
+    within an update). ``constant`` keeps a float step size, so its optimizer state is the
+    one saved by runs made before the schedule existed.
+    """
+    if config.lr_schedule == "constant":
+        return optax.adam(config.learning_rate, eps=config.adam_eps)
+
+    def step_size(count):
+        update = (count // steps_per_update).astype(jnp.float32)
+        return config.learning_rate * (1.0 - update / config.num_updates)
+
+    return optax.adam(step_size, eps=config.adam_eps)
 
 
 def _to_sequences(x: jax.Array) -> jax.Array:
@@ -386,7 +400,10 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
     split_envs = _env_splitter(config)
     obs_dim, action_dim = observation_size(env), env.action_size
     agent = make_agent(config, obs_dim, action_dim)
-    optimizer = make_optimizer(config)
+    # One Adam state for all parameters (the joint update), or one per phase (model_epochs > 0),
+    # each annealed over its own gradient steps per update.
+    optimizer = make_optimizer(config, config.update_epochs * config.num_minibatches)
+    model_optimizer = make_optimizer(config, max(1, config.model_epochs) * config.num_minibatches)
     num_chunks = config.unroll_length // config.seq_len
     num_sequences = config.num_sequences
     minibatch_size = num_sequences // config.num_minibatches
@@ -401,7 +418,10 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
 
     def init_opt_state(params):
         if separate:
-            return {part: optimizer.init(params[part]) for part in ("actor_critic", "imputer")}
+            return {
+                "actor_critic": optimizer.init(params["actor_critic"]),
+                "imputer": model_optimizer.init(params["imputer"]),
+            }
         return optimizer.init(params)
 
     def update_normalizer(norm, transitions: Transition):
@@ -431,6 +451,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
         """A gradient step of ``params[part]`` (None: all parameters) on ``part_loss(params,
         minibatch, noise_var, key)``, with that part's Adam state (``model_epochs`` > 0 keeps
         one per part; the joint update one for all)."""
+        part_optimizer = model_optimizer if part == "imputer" else optimizer
         own = lambda tree: tree if part is None else tree[part]  # noqa: E731
         with_own = lambda tree, value: value if part is None else tree | {part: value}  # noqa: E731
 
@@ -445,7 +466,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
                 noise_var,
                 key,
             )
-            updates, own_state = optimizer.update(grads, own(opt_state), own(params))
+            updates, own_state = part_optimizer.update(grads, own(opt_state), own(params))
             params = with_own(params, optax.apply_updates(own(params), updates))
             return (params, with_own(opt_state, own_state), noise_var), metrics
 

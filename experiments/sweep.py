@@ -81,6 +81,25 @@ FIGURE_METHODS = ("fa", "bmi", "ei", "dr", "adr", "bi")  # Fig. 2's methods, in 
 TABLE_METHODS = ("bi", "ei", "ppo")  # Table 1's (ACKTR is not implemented)
 CLEAN = (0.0, 0.0)  # η, σ of "complete and clean observations"
 LAYOUTS = {
+    # The paper's sample efficiency (Baselines' ppo2 on MuJoCo): 2,048 samples per update in
+    # 32 minibatches of 64 steps, 10 epochs, lr 3e-4 annealed linearly to 0, so 976 updates and
+    # 312,320 gradient steps in 2M env steps. The 2,048 samples come from 64 envs × 32 steps
+    # (Baselines: 1 env × 2,048) so that a GPU takes 32 sequential env steps per update, not
+    # 2,048; GAE is then truncated every 32 steps and bootstrapped from V there. Beliefs are
+    # re-filtered once per epoch (Algorithm 1, lines 12-17, with the epoch's parameters).
+    "paper": dict(
+        preset="paper",
+        total_steps=2_000_000,
+        num_envs=64,
+        unroll_length=32,
+        seq_len=32,
+        num_minibatches=32,
+        update_epochs=10,
+        lr_schedule="linear",
+        refilter="epoch",
+        eval_every=61,
+        num_eval_envs=10,
+    ),
     "gpu": dict(
         preset="paper",
         total_steps=2_000_000,
@@ -393,7 +412,7 @@ def main(argv: list[str] | None = None) -> None:
         "figB1_sampled_<task>.png): imputation on the states training visits (default 0: none)",
     )
     parser.add_argument("--no-clean", action="store_true", help="skip the clean setting (Table 1)")
-    parser.add_argument("--layout", choices=sorted(LAYOUTS), default="gpu")
+    parser.add_argument("--layout", choices=sorted(LAYOUTS), default="paper")
     parser.add_argument("--tiny", action="store_true", help="--layout tiny --tasks inverted_pendulum --seeds 1")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, all runs")
     parser.add_argument(

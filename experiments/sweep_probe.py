@@ -136,7 +136,8 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--steps", type=int, default=None, help="env steps per run (default: the layout's)")
     parser.add_argument("--updates", type=int, default=None, help="updates timed (default: the layout's eval_every)")
     parser.add_argument("--episodes", type=int, default=10, help="episodes of the final execution")
-    parser.add_argument("--layout", choices=sorted(LAYOUTS), default="gpu")
+    parser.add_argument("--layout", choices=sorted(LAYOUTS), default="paper")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     parser.add_argument("--tiny", action="store_true", help="--layout tiny --task inverted_pendulum --seeds 1")
     parser.add_argument("--out", help="write the results here as JSON")
     args = parser.parse_args(argv)
@@ -159,9 +160,14 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv)
-    from bippo_jax.config import ConfigError, make_config
+    from bippo_jax.config import ConfigError, make_config, parse_overrides
 
-    overrides = program_overrides(args.layout, args.task, args.method, args.steps, {})
+    try:
+        extra = parse_overrides(args.set)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    overrides = program_overrides(args.layout, args.task, args.method, args.steps, extra)
     settings = settings_for(args.method, args.eta_list, args.sigma_list, clean=True)
     try:
         config = make_config(overrides)  # every bad key or size is named here, before compiling
