@@ -148,14 +148,21 @@ def make_optimizer(config: Config, steps_per_update: int) -> optax.GradientTrans
     within an update). ``constant`` keeps a float step size, so its optimizer state is the
     one saved by runs made before the schedule existed.
     """
+    return optax.adam(step_size_schedule(config, steps_per_update), eps=config.adam_eps)
+
+
+def step_size_schedule(config: Config, steps_per_update: int) -> float | optax.Schedule:
+    """Adam's step size: the float ``learning_rate`` (``constant``), or for ``linear`` the
+    schedule n ↦ learning_rate · (1 − ⌊n / steps_per_update⌋ / num_updates) of the gradient
+    steps n taken so far."""
     if config.lr_schedule == "constant":
-        return optax.adam(config.learning_rate, eps=config.adam_eps)
+        return config.learning_rate
 
     def step_size(count):
         update = (count // steps_per_update).astype(jnp.float32)
         return config.learning_rate * (1.0 - update / config.num_updates)
 
-    return optax.adam(step_size, eps=config.adam_eps)
+    return step_size
 
 
 def _to_sequences(x: jax.Array) -> jax.Array:
