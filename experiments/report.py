@@ -14,6 +14,8 @@ Writes into DIR:
                   belief mean ± 2σ, for the three dimensions that vary most
   table1.md       clean observations: maximum reward within the run's steps and steps to the
                   paper's threshold, for bi, ei, ppo, next to the paper's Table 1
+  claims.csv      the paper's pairwise claims per task (task, claim, metric, difference,
+                  ci_low, ci_high, verdict): ``report.orderings``
   report.md       setup, the tables above and the paper's orderings checked task by task
   table.txt       the short table printed at the end of a sweep
 
@@ -31,6 +33,8 @@ import os
 from collections import defaultdict
 
 import numpy as np
+
+from experiments import stats
 
 FIGURE_METHODS = ("fa", "bmi", "ei", "dr", "adr", "bi")
 TABLE_METHODS = ("bi", "ei", "ppo")
@@ -176,8 +180,9 @@ def read_paper_table() -> dict[str, dict]:
 
 
 def table1(rows: list[dict], curves: list[dict]) -> list[dict]:
-    """Clean observations, per (task, method): the maximum of the seed-mean evaluation curve
-    and the first env step at which it reaches the paper's threshold (inf if never)."""
+    """Clean observations, per (task, method): the maximum of the seed-mean evaluation curve,
+    the first env step at which it reaches the paper's threshold (inf if never), and the
+    median over seeds of each seed's best evaluation with its bootstrap 95% interval."""
     paper = read_paper_table()
     out = []
     for task in sorted({r["task"] for r in rows}):
@@ -194,6 +199,11 @@ def table1(rows: list[dict], curves: list[dict]) -> list[dict]:
             reached = [s for s, r in zip(steps, curve, strict=True) if r >= threshold]
             seeds = len(per_step[steps[0]])
             entry = dict(task=task, method=method, seeds=seeds, max_reward=max(curve), threshold=threshold)
+            best = defaultdict(lambda: -math.inf)  # each seed's best evaluation
+            for c in points:
+                best[c["seed"]] = max(best[c["seed"]], c["eval_reward"])
+            median, low, high = stats.interval(list(best.values()), np.median)
+            entry.update(median_best=median, median_best_low=low, median_best_high=high)
             entry["steps_to_threshold"] = reached[0] if reached else math.inf
             key = {"bi": "bi_ppo", "ei": "ei_ppo", "ppo": "ppo"}[method]
             if task in paper:
@@ -203,26 +213,51 @@ def table1(rows: list[dict], curves: list[dict]) -> list[dict]:
     return out
 
 
+# Fig. B1's ordering of imputation MSE (lower is better): BI below EI below FA.
+PAPER_MSE_ORDER = (("bi", "ei"), ("ei", "fa"), ("bi", "fa"))
+
+
+def _per_seed_means(rows: list[dict], task: str, method: str, key: str) -> list[float]:
+    """Each seed's mean of ``key`` over the corrupted settings (η > 0), seeds in order."""
+    by_seed: dict[int, list[float]] = defaultdict(list)
+    for r in rows:
+        if r["task"] == task and r["method"] == method and r["eta"] > 0 and math.isfinite(r[key]):
+            by_seed[r["seed"]].append(r[key])
+    return [float(np.mean(by_seed[s])) for s in sorted(by_seed)]
+
+
 def orderings(rows: list[dict]) -> list[dict]:
-    """Per task, each of the paper's pairwise claims: does it hold in our mean executed reward
-    over the corrupted settings (η > 0)?"""
+    """Per task, each of the paper's pairwise claims on the corrupted settings (η > 0): the
+    difference of the per-seed means, a bootstrap 95% interval over seeds and a verdict
+    (``experiments.stats.difference``). Rewards: ``a > b`` holds when mean(a) − mean(b) is
+    above 0; imputation MSE: ``a < b`` holds when mean(b) − mean(a) is above 0, the
+    difference then reported as mean(a) − mean(b) with its interval."""
     out = []
     for task in sorted({r["task"] for r in rows}):
-        score = {}
-        for method in FIGURE_METHODS:
-            chosen = [r for r in rows if r["task"] == task and r["method"] == method and r["eta"] > 0]
-            if chosen:
-                score[method] = float(np.mean([r["reward_mean"] for r in chosen]))
-        for a, b in PAPER_ORDER:
-            if a in score and b in score:
-                out.append(
-                    dict(
-                        task=task,
-                        claim=f"{a} > {b}",
-                        ours=f"{score[a]:.1f} vs {score[b]:.1f}",
-                        holds=score[a] > score[b],
-                    )
+        claims = [(a, b, "reward_mean", f"{a} > {b}", 1.0) for a, b in PAPER_ORDER]
+        claims += [(a, b, "imputation_mse_mean", f"{a} < {b}", -1.0) for a, b in PAPER_MSE_ORDER]
+        for a, b, key, claim, sign in claims:
+            sa, sb = _per_seed_means(rows, task, a, key), _per_seed_means(rows, task, b, key)
+            if not sa or not sb:
+                continue
+            diff, low, high, _ = stats.difference(sa, sb)
+            # the verdict on the signed difference (positive = the claim's direction)
+            verdict = stats.verdict(*sorted((sign * low, sign * high)))
+            metric = "reward" if key == "reward_mean" else "imputation_mse"
+            out.append(
+                dict(
+                    task=task,
+                    claim=claim,
+                    metric=metric,
+                    a_mean=float(np.mean(sa)),
+                    b_mean=float(np.mean(sb)),
+                    seeds=f"{len(sa)}/{len(sb)}",
+                    difference=diff,
+                    ci_low=low,
+                    ci_high=high,
+                    verdict=verdict,
                 )
+            )
     return out
 
 
@@ -266,6 +301,8 @@ def write_all(out: str) -> None:
             figures.append(f"episode_{task}.png")
     table = table1(rows, curves)
     order = orderings(rows)
+    claim_columns = ("task", "claim", "metric", "difference", "ci_low", "ci_high", "verdict")
+    write_csv(os.path.join(out, "claims.csv"), [{k: o[k] for k in claim_columns} for o in order])
     lines = _report_lines(summary, programs, rows, table, order, execution, figures)
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -277,15 +314,18 @@ def write_all(out: str) -> None:
 
 def _table1_lines(table: list[dict]) -> list[str]:
     lines = [
-        "| task | method | seeds | max reward | paper | steps to threshold | paper | threshold |",
-        "|" + "---|" * 8,
+        "| task | method | seeds | max reward | paper | steps to threshold | paper | threshold "
+        "| median best [95% CI] | median ≥ threshold |",
+        "|" + "---|" * 10,
     ]
     for t in table:
         paper_steps = t.get("paper_ksteps_to_threshold", math.nan) * 1e3
+        reached = "yes" if t["median_best"] >= t["threshold"] else "no"
         lines.append(
             f"| {t['task']} | {t['method']} | {t['seeds']} | {t['max_reward']:.1f} "
             f"| {t.get('paper_max_reward', math.nan):g} "
-            f"| {_fmt_steps(t['steps_to_threshold'])} | {_fmt_steps(paper_steps)} | {t['threshold']:g} |"
+            f"| {_fmt_steps(t['steps_to_threshold'])} | {_fmt_steps(paper_steps)} | {t['threshold']:g} "
+            f"| {t['median_best']:.1f} [{t['median_best_low']:.1f}, {t['median_best_high']:.1f}] | {reached} |"
         )
     return lines
 
@@ -343,10 +383,17 @@ def _report_lines(summary, programs, rows, table, order, execution, figures) -> 
             "",
         ]
     lines += ["## Programs", "", "```", *_short_table(summary, programs, rows), "```", ""]
-    lines += ["## Orderings against the paper (mean executed reward over η > 0)", ""]
+    lines += [
+        "## The paper's claims (per-seed means over η > 0; difference a − b, bootstrap 95% interval over seeds)",
+        "",
+    ]
     if order:
-        lines += ["| task | paper's claim | ours | holds |", "|---|---|---|---|"]
-        lines += [f"| {o['task']} | {o['claim']} | {o['ours']} | {'yes' if o['holds'] else 'no'} |" for o in order]
+        lines += ["| task | claim | metric | a | b | seeds | difference [95% CI] | verdict |", "|" + "---|" * 8]
+        lines += [
+            f"| {o['task']} | {o['claim']} | {o['metric']} | {o['a_mean']:.4g} | {o['b_mean']:.4g} | {o['seeds']} "
+            f"| {o['difference']:+.4g} [{o['ci_low']:+.4g}, {o['ci_high']:+.4g}] | {o['verdict']} |"
+            for o in order
+        ]
     else:
         lines.append("(not enough methods ran to check any)")
     lines += ["", "## Table 1 (clean observations: η = 0, σ = 0)", "", *_table1_lines(table), ""]

@@ -176,21 +176,35 @@ def test_table1_takes_the_seed_mean_curve_and_the_first_step_over_the_threshold(
     (entry,) = report.table1([dict(task="hopper")], curves + [noise])
     assert entry["max_reward"] == pytest.approx(2100.0) and entry["steps_to_threshold"] == 300
     assert entry["threshold"] == 2000 and entry["paper_max_reward"] == 3828
+    # seeds' best evaluations 2100 and 2300: median 2200
+    assert entry["median_best"] == pytest.approx(2200.0)
+    assert entry["median_best_low"] == pytest.approx(2100.0) and entry["median_best_high"] == pytest.approx(2300.0)
     (never,) = report.table1([dict(task="hopper")], [dict(curves[0], eval_reward=10.0)])
     assert never["steps_to_threshold"] == float("inf")
 
 
-def test_orderings_check_the_papers_pairs_over_corrupted_settings_only():
-    from experiments import report
+def test_orderings_give_each_claim_a_seed_bootstrap_interval_over_corrupted_settings_only():
+    from experiments import report, stats
 
+    rewards = dict(bi=(50.0, 52.0, 54.0), fa=(60.0, 61.0, 62.0), bmi=(40.0, 58.0, 45.0))
+    mse = dict(bi=0.01, fa=0.05, bmi=0.1)
     rows = [
-        _row("ant", "bi", 0.3, 1.0, 0, 50.0),
-        _row("ant", "fa", 0.3, 1.0, 0, 60.0),
-        _row("ant", "bi", 0.0, 0.0, 0, 0.0),  # clean: not part of the comparison
-        _row("ant", "bmi", 0.3, 1.0, 0, 40.0),
+        _row("ant", method, eta, 1.0, seed, r + (eta == 0.3), mse=mse[method])
+        for method, per_seed in rewards.items()
+        for seed, r in enumerate(per_seed)
+        for eta in (0.1, 0.3)
     ]
-    claims = {o["claim"]: o["holds"] for o in report.orderings(rows)}
-    assert claims == {"bi > fa": False, "bi > bmi": True, "bmi > fa": False}
+    rows.append(_row("ant", "bi", 0.0, 0.0, 0, 0.0))  # clean: not part of the comparison
+    found = {o["claim"]: o for o in report.orderings(rows)}
+    assert set(found) == {"bi > fa", "bi > bmi", "bmi > fa", "bi < fa"}
+    assert found["bi > fa"]["verdict"] == "fails" and found["bi > fa"]["difference"] == pytest.approx(52.0 - 61.0)
+    assert found["bi > bmi"]["verdict"] == "undecided"  # bmi's seeds straddle bi's
+    assert found["bi > bmi"]["difference"] == pytest.approx(52.0 - 143.0 / 3)
+    expected = stats.difference([50.5, 52.5, 54.5], [40.5, 58.5, 45.5])
+    assert (found["bi > bmi"]["ci_low"], found["bi > bmi"]["ci_high"]) == pytest.approx(expected[1:3])
+    mse_claim = found["bi < fa"]  # imputation MSE: lower is better
+    assert mse_claim["metric"] == "imputation_mse" and mse_claim["verdict"] == "holds"
+    assert mse_claim["difference"] == pytest.approx(0.01 - 0.05) and mse_claim["ci_high"] < 0
 
 
 def _write_program(folder, task: str, method: str, rows: list[dict], timing: dict | None = None) -> None:
@@ -220,10 +234,14 @@ def test_report_writes_tables_and_figures_from_program_results(tmp_path):
         timing = dict(episode_s=0.5, model_s=0.1) if method == "bi" else {}  # fa: cut before its timing
         _write_program(tmp_path, "hopper", method, [r for r in rows if r["method"] == method], timing)
     report.write_all(str(tmp_path))
-    for name in ("runs.csv", "execution.csv", "fig2_hopper.png", "figB1_hopper.png", "report.md", "table.txt"):
+    for name in ("runs.csv", "claims.csv", "execution.csv", "fig2_hopper.png", "figB1_hopper.png", "report.md"):
         assert (tmp_path / name).stat().st_size > 0, name
     text = (tmp_path / "report.md").read_text()
-    assert "| hopper | bi > fa | 30.0 vs 20.0 | yes |" in text
+    # one seed a method: the interval is the point itself
+    assert "| hopper | bi > fa | reward | 30 | 20 | 1/1 | +10 [+10, +10] | holds |" in text
+    claims = (tmp_path / "claims.csv").read_text().splitlines()
+    assert claims[0] == "task,claim,metric,difference,ci_low,ci_high,verdict"
+    assert "hopper,bi > fa,reward,10.0,10.0,10.0,holds" in claims
     assert "| hopper | bi | 0.3 | 1 | 0.500 | 0.100 |" in text and "| hopper | fa | 0.3 | 1 | — (not measured)" in text
     assert "NOT FINITE" not in text
     assert not (tmp_path / "figB1_sampled_hopper.png").exists()  # no --sampled-episodes

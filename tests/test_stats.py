@@ -1,0 +1,49 @@
+"""experiments.stats: the percentile bootstrap against SciPy's, and the verdicts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats as scipy_stats
+
+from experiments import stats
+
+SAMPLE = np.random.default_rng(7).normal(1000.0, 300.0, size=12)
+
+
+@pytest.mark.parametrize("statistic", [np.mean, np.median])
+def test_interval_matches_scipys_percentile_bootstrap(statistic):
+    value, low, high = stats.interval(SAMPLE, statistic, resamples=20_000)
+    reference = scipy_stats.bootstrap(
+        (SAMPLE,), statistic, n_resamples=20_000, method="percentile", rng=np.random.default_rng(1)
+    ).confidence_interval
+    assert value == pytest.approx(statistic(SAMPLE))
+    spread = SAMPLE.std()
+    assert low == pytest.approx(reference.low, abs=0.05 * spread)
+    assert high == pytest.approx(reference.high, abs=0.05 * spread)
+    assert low < value < high
+
+
+def test_difference_matches_scipys_two_sample_bootstrap_and_gives_verdicts():
+    b = SAMPLE[:6] - 400.0
+    diff, low, high, verdict = stats.difference(SAMPLE[6:], b, resamples=20_000)
+    reference = scipy_stats.bootstrap(
+        (SAMPLE[6:], b),
+        lambda x, y, axis: x.mean(axis) - y.mean(axis),
+        n_resamples=20_000,
+        method="percentile",
+        rng=np.random.default_rng(1),
+    ).confidence_interval
+    assert diff == pytest.approx(SAMPLE[6:].mean() - b.mean())
+    assert (low, high) == pytest.approx((reference.low, reference.high), abs=0.05 * SAMPLE.std())
+    assert verdict == "holds"
+    assert stats.difference(b, SAMPLE[6:])[3] == "fails"
+    assert stats.difference(SAMPLE[:6], SAMPLE[6:])[3] == "undecided"
+
+
+def test_intervals_are_reproducible_and_refuse_empty_samples():
+    assert stats.interval(SAMPLE) == stats.interval(SAMPLE)
+    with pytest.raises(ValueError, match="non-empty"):
+        stats.interval([])
+    with pytest.raises(ValueError, match="at least one seed"):
+        stats.difference([], [1.0])
