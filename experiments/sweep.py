@@ -1,6 +1,6 @@
 """The paper's experiments: the robustness sweep (Fig. 2, Fig. B1), Table 1, execution time.
 
-    python -m experiments.sweep --tasks ant,halfcheetah,hopper --out /tmp/sweep --archive $OUT/sweep.tar.gz
+    python -m experiments.sweep --tasks ant,halfcheetah,hopper --seeds 5 --out /tmp/sweep --archive /tmp/sweep.tar.gz
     python -m experiments.sweep --tiny --out /tmp/sweep_tiny       # the CPU check: tiny sizes
     python -m experiments.sweep --report /tmp/sweep                # redraw figures and tables only
 
@@ -12,17 +12,25 @@ the same program; the oracle ``ppo`` sees clean observations whatever the settin
 runs the clean setting only. The paper's protocol is the default: evaluate every
 ``eval_every`` updates, keep the best parameters, execute them for 10 deterministic episodes.
 
-Run layout (``--layout gpu``, the default): the ``paper`` preset's PPO (γ 0.99, λ 0.95,
-clip 0.2, lr 3e-4 (1e-4 for Swimmer: ``TASK_OVERRIDES``), reward normalization, gradient
-clipping 0.5 (per part of J), shared first layer, 2×64 networks, 1000-step episodes) at a
-sample layout that keeps a vmapped grid busy on one GPU:
-256 envs × 32 steps = 8,192 steps per update (the paper's Baselines used 2,048), 8
-minibatches of 64 sequences of 16 steps, 4 epochs (the paper: 10); an evaluation of 16
-episodes every 20 updates (163,840 steps; the paper saved a model every 2,048 steps).
+Run layout (``--layout paper``, the default): the paper's sample efficiency. The ``paper``
+preset's PPO (γ 0.99, λ 0.95, clip 0.2, Adam 3e-4 annealed linearly to 0 (``lr_schedule``),
+ε 1e-5, no entropy bonus, observation and reward normalization, gradient clipping 0.5 (per
+part of J), 2×64 tanh networks sharing the first layer, 1000-step episodes) with 2,048
+samples per update in 32 minibatches of 64 steps and 10 epochs: 976 updates and 312,320
+gradient steps in 2M env steps, as Baselines' ppo2 takes. The samples come from 64 envs ×
+32 steps (Baselines: 1 × 2,048) so that a GPU takes 32 sequential env steps per update;
+GAE is cut every 32 steps and bootstrapped from V (``results/paper_layout_cpu_hopper/``:
+no loss of learning on the CPU). Every method's carried state is re-filtered once per epoch
+with that epoch's parameters (``refilter=epoch``; DR and ADR unroll their LSTM per
+minibatch). An evaluation of 10 episodes every 61 updates (16 in a run).
+
+``--layout gpu`` is the earlier layout that kept the grid's sequential steps few: 256 envs ×
+32 steps = 8,192 steps per update, 8 minibatches of 64 sequences of 16 steps, 4 epochs,
+constant lr (244 updates, 7,808 gradient steps in 2M env steps: 40× fewer than the paper's),
+an evaluation of 16 episodes every 20 updates. Its results (``results/sweep_hopper_h100_v2/``
+and the other ``sweep_*`` folders of 2026-12-15 to 12-22) are far from converged.
 The layout is set by the sequential steps a run takes, which bound its wall time on a GPU
-(below): 256 envs × 32 steps instead of 128 × 64 halve the rollout's sequential steps for
-the same batch, and evaluating every 20 updates instead of 10 halves the evaluation's
-(up to 1,000 sequential steps each).
+(below).
 
 Each (task, method) is a worker process (``experiments.workers``): all compile at once
 (CPU work) and then share the GPU. On an H200 (2026-12-15) these programs were bound by
