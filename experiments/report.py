@@ -7,6 +7,7 @@ Writes into DIR:
                   step, the best parameters' 10-episode reward mean ± std, imputation MSE,
                   belief NLL (mean and median over steps) and ±2σ coverage, steps/s)
   curves.csv      every evaluation during training (task, method, η, σ, seed, env_steps, reward)
+  train_curves.csv  the training episode return every ``sweep.TRAIN_CURVE_EVERY`` updates
   execution.csv   seconds per episode, one env: agent + env, and the agent alone
   fig2_<task>.png   episode reward per setting and method (the paper's Fig. 2)
   figB1_<task>.png  imputation MSE per setting and method (the paper's Fig. B1)
@@ -179,15 +180,29 @@ def read_paper_table() -> dict[str, dict]:
         return {row["task"]: row for row in csv.DictReader(f)}
 
 
-def table1(rows: list[dict], curves: list[dict]) -> list[dict]:
+def _first_step_over(points: list[dict], key: str, threshold: float) -> float:
+    """The first env step at which the seed-mean of ``key`` reaches ``threshold`` (inf if never)."""
+    per_step: dict[int, list[float]] = defaultdict(list)
+    for c in points:
+        per_step[c["env_steps"]].append(c[key])
+    return next((s for s in sorted(per_step) if np.mean(per_step[s]) >= threshold), math.inf)
+
+
+def _clean(points: list[dict], task: str, method: str) -> list[dict]:
+    """The points of (task, method) in the clean setting (η = σ = 0)."""
+    return [c for c in points if (c["task"], c["method"], c["eta"], c["sigma"]) == (task, method, 0.0, 0.0)]
+
+
+def table1(rows: list[dict], curves: list[dict], train_curves: list[dict] = ()) -> list[dict]:
     """Clean observations, per (task, method): the maximum of the seed-mean evaluation curve,
     the first env step at which it reaches the paper's threshold (inf if never), and the
-    median over seeds of each seed's best evaluation with its bootstrap 95% interval."""
+    median over seeds of each seed's best evaluation with its bootstrap 95% interval, and
+    the first step at which the seed-mean training episode return reaches the threshold."""
     paper = read_paper_table()
     out = []
     for task in sorted({r["task"] for r in rows}):
         for method in TABLE_METHODS:
-            points = [c for c in curves if (c["task"], c["method"], c["eta"], c["sigma"]) == (task, method, 0.0, 0.0)]
+            points = _clean(curves, task, method)
             if not points:
                 continue
             per_step: dict[int, list[float]] = defaultdict(list)
@@ -196,7 +211,6 @@ def table1(rows: list[dict], curves: list[dict]) -> list[dict]:
             steps = sorted(per_step)
             curve = [float(np.mean(per_step[s])) for s in steps]
             threshold = float(paper[task]["threshold"]) if task in paper else math.nan
-            reached = [s for s, r in zip(steps, curve, strict=True) if r >= threshold]
             seeds = len(per_step[steps[0]])
             entry = dict(task=task, method=method, seeds=seeds, max_reward=max(curve), threshold=threshold)
             best = defaultdict(lambda: -math.inf)  # each seed's best evaluation
@@ -204,7 +218,12 @@ def table1(rows: list[dict], curves: list[dict]) -> list[dict]:
                 best[c["seed"]] = max(best[c["seed"]], c["eval_reward"])
             median, low, high = stats.interval(list(best.values()), np.median)
             entry.update(median_best=median, median_best_low=low, median_best_high=high)
-            entry["steps_to_threshold"] = reached[0] if reached else math.inf
+            # the same threshold on the training episodes' return (Baselines' logged curve)
+            train = _clean(train_curves, task, method)
+            entry["train_steps_to_threshold"] = (
+                _first_step_over(train, "train_return", threshold) if train else math.nan
+            )
+            entry["steps_to_threshold"] = _first_step_over(points, "eval_reward", threshold)
             key = {"bi": "bi_ppo", "ei": "ei_ppo", "ppo": "ppo"}[method]
             if task in paper:
                 entry["paper_max_reward"] = float(paper[task][f"{key}_max_reward"])
@@ -266,6 +285,8 @@ def _seconds(entry: dict, key: str) -> str:
 
 
 def _fmt_steps(x: float) -> str:
+    if math.isnan(x):
+        return "—"
     return "∞" if math.isinf(x) else f"{x / 1e3:,.0f}k"
 
 
@@ -273,9 +294,11 @@ def write_all(out: str) -> None:
     summary, programs = load(out)
     rows = [r for p in programs for r in p["rows"]]
     curves = [c for p in programs for c in p["curves"]]
+    train_curves = [c for p in programs for c in p.get("train_curves", [])]  # since 2026-12-23
     execution = [p["execution"] | {"device": summary.get("device", "")} for p in programs]
     write_csv(os.path.join(out, "runs.csv"), rows)
     write_csv(os.path.join(out, "curves.csv"), curves)
+    write_csv(os.path.join(out, "train_curves.csv"), train_curves)
     write_csv(os.path.join(out, "execution.csv"), execution)
     figures = []
     sampled = [r for r in rows if "sampled_imputation_mse_mean" in r]  # programs run with --sampled-episodes
@@ -299,7 +322,7 @@ def write_all(out: str) -> None:
             and episode_figure(npz, task, bi["trace_setting"], os.path.join(out, f"episode_{task}.png"))
         ):
             figures.append(f"episode_{task}.png")
-    table = table1(rows, curves)
+    table = table1(rows, curves, train_curves)
     order = orderings(rows)
     claim_columns = ("task", "claim", "metric", "difference", "ci_low", "ci_high", "verdict")
     write_csv(os.path.join(out, "claims.csv"), [{k: o[k] for k in claim_columns} for o in order])
@@ -315,8 +338,8 @@ def write_all(out: str) -> None:
 def _table1_lines(table: list[dict]) -> list[str]:
     lines = [
         "| task | method | seeds | max reward | paper | steps to threshold | paper | threshold "
-        "| median best [95% CI] | median ≥ threshold |",
-        "|" + "---|" * 10,
+        "| median best [95% CI] | median ≥ threshold | steps to threshold, training return |",
+        "|" + "---|" * 11,
     ]
     for t in table:
         paper_steps = t.get("paper_ksteps_to_threshold", math.nan) * 1e3
@@ -325,7 +348,8 @@ def _table1_lines(table: list[dict]) -> list[str]:
             f"| {t['task']} | {t['method']} | {t['seeds']} | {t['max_reward']:.1f} "
             f"| {t.get('paper_max_reward', math.nan):g} "
             f"| {_fmt_steps(t['steps_to_threshold'])} | {_fmt_steps(paper_steps)} | {t['threshold']:g} "
-            f"| {t['median_best']:.1f} [{t['median_best_low']:.1f}, {t['median_best_high']:.1f}] | {reached} |"
+            f"| {t['median_best']:.1f} [{t['median_best_low']:.1f}, {t['median_best_high']:.1f}] | {reached} "
+            f"| {_fmt_steps(t.get('train_steps_to_threshold', math.nan))} |"
         )
     return lines
 

@@ -88,6 +88,10 @@ TASKS = (
 FIGURE_METHODS = ("fa", "bmi", "ei", "dr", "adr", "bi")  # Fig. 2's methods, in its order
 TABLE_METHODS = ("bi", "ei", "ppo")  # Table 1's (ACKTR is not implemented)
 CLEAN = (0.0, 0.0)  # η, σ of "complete and clean observations"
+# Every this many updates a run's training episode return goes into ``train_curves``: the
+# curve Baselines' logs give (Table 1's steps to the threshold at 16k-step resolution, not
+# the evaluations' 125k).
+TRAIN_CURVE_EVERY = 8
 LAYOUTS = {
     # The paper's sample efficiency (Baselines' ppo2 on MuJoCo): 2,048 samples per update in
     # 32 minibatches of 64 steps, 10 epochs, lr 3e-4 annealed linearly to 0, so 976 updates and
@@ -234,7 +238,8 @@ def run_program(
     steps_per_run = config.num_updates * config.steps_per_update
     print(f"[{name}] trained and evaluated in {run_s:.1f} s", flush=True)
 
-    rows, curves = [], []
+    rows, curves, train_curves = [], [], []
+    train_returns = np.asarray(result.metrics["episode_return"])  # [runs, updates]
     for i, (eta, sigma, seed) in enumerate(grid):
         episodes = jax.tree.map(lambda x, i=i: x[i], result.episodes)
         row = dict(task=config.env, method=config.method, eta=eta, sigma=sigma, seed=seed)
@@ -257,6 +262,11 @@ def run_program(
                 dict(task=config.env, method=config.method, eta=eta, sigma=sigma, seed=seed)
                 | dict(env_steps=int(update) * config.steps_per_update, eval_reward=float(reward))
             )
+        for update in range(TRAIN_CURVE_EVERY, config.num_updates + 1, TRAIN_CURVE_EVERY):
+            train_curves.append(
+                dict(task=config.env, method=config.method, eta=eta, sigma=sigma, seed=seed)
+                | dict(env_steps=update * config.steps_per_update, train_return=float(train_returns[i, update - 1]))
+            )
     # Execution time and the episode plot: the hardest setting's first seed, best parameters.
     shown = max(range(len(grid)), key=lambda i: (grid[i][0], grid[i][1], -grid[i][2]))
     out = dict(
@@ -273,6 +283,7 @@ def run_program(
         trace_setting=dict(eta=grid[shown][0], sigma=grid[shown][1], seed=grid[shown][2]),
         rows=rows,
         curves=curves,
+        train_curves=train_curves,
     )
     save(out, None)
 

@@ -173,7 +173,13 @@ def test_table1_takes_the_seed_mean_curve_and_the_first_step_over_the_threshold(
         for step, r in zip((100, 200, 300), rewards, strict=True)
     ]  # seed means 1100, 1900, 2100: over Hopper's 2000 first at 300
     noise = dict(task="hopper", method="bi", eta=0.3, sigma=1.0, seed=0, env_steps=100, eval_reward=5000.0)
-    (entry,) = report.table1([dict(task="hopper")], curves + [noise])
+    train = [
+        dict(task="hopper", method="bi", eta=0.0, sigma=0.0, seed=s, env_steps=step, train_return=r)
+        for s, rewards in enumerate([(1900, 2050), (2000, 2000)])
+        for step, r in zip((16, 32), rewards, strict=True)
+    ]  # seed means 1950, 2025: the training return reaches 2000 at step 32
+    (entry,) = report.table1([dict(task="hopper")], curves + [noise], train)
+    assert entry["train_steps_to_threshold"] == 32
     assert entry["max_reward"] == pytest.approx(2100.0) and entry["steps_to_threshold"] == 300
     assert entry["threshold"] == 2000 and entry["paper_max_reward"] == 3828
     # seeds' best evaluations 2100 and 2300: median 2200
