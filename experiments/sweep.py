@@ -73,6 +73,8 @@ import tempfile
 import time
 from collections.abc import Callable
 
+import numpy as np
+
 from experiments import workers
 
 TASKS = (
@@ -239,7 +241,7 @@ def run_program(
     print(f"[{name}] trained and evaluated in {run_s:.1f} s", flush=True)
 
     rows, curves, train_curves = [], [], []
-    train_returns = np.asarray(result.metrics["episode_return"])  # [runs, updates]
+    train_returns, episodes_ended = (np.asarray(result.metrics[k]) for k in ("episode_return", "episodes"))
     for i, (eta, sigma, seed) in enumerate(grid):
         episodes = jax.tree.map(lambda x, i=i: x[i], result.episodes)
         row = dict(task=config.env, method=config.method, eta=eta, sigma=sigma, seed=seed)
@@ -262,10 +264,10 @@ def run_program(
                 dict(task=config.env, method=config.method, eta=eta, sigma=sigma, seed=seed)
                 | dict(env_steps=int(update) * config.steps_per_update, eval_reward=float(reward))
             )
-        for update in range(TRAIN_CURVE_EVERY, config.num_updates + 1, TRAIN_CURVE_EVERY):
+        for env_steps, train_return in training_curve(train_returns[i], episodes_ended[i], config.steps_per_update):
             train_curves.append(
                 dict(task=config.env, method=config.method, eta=eta, sigma=sigma, seed=seed)
-                | dict(env_steps=update * config.steps_per_update, train_return=float(train_returns[i, update - 1]))
+                | dict(env_steps=env_steps, train_return=train_return)
             )
     # Execution time and the episode plot: the hardest setting's first seed, best parameters.
     shown = max(range(len(grid)), key=lambda i: (grid[i][0], grid[i][1], -grid[i][2]))
@@ -306,6 +308,19 @@ def run_program(
     )
     save(out, {f: np.asarray(getattr(trace, f)) for f in trace._fields if f != "inputs"})
     return True
+
+
+def training_curve(returns, episodes_ended, steps_per_update: int, every: int = TRAIN_CURVE_EVERY):
+    """[(env_steps, return)] every ``every`` updates from one run's per-update training
+    metrics: ``returns`` (the last finished episode's return, carried) and ``episodes_ended``
+    (episodes finished in that update). Updates before any episode has ended carry the
+    initial 0, not a return, and are left out."""
+    finished = np.cumsum(np.asarray(episodes_ended)) > 0
+    return [
+        (update * steps_per_update, float(returns[update - 1]))
+        for update in range(every, len(returns) + 1, every)
+        if finished[update - 1]
+    ]
 
 
 def run_is_finite(eval_returns, row: dict) -> bool:

@@ -154,6 +154,15 @@ def test_a_task_override_changes_its_task_only_and_yields_to_set():
     assert report._learning_rates(configs[:1] * 2) == "0.0003"
 
 
+def test_training_curve_starts_once_an_episode_has_ended():
+    from experiments.sweep import training_curve
+
+    returns = [0.0, 0.0, 0.0, 12.0, 12.0, 15.0]  # carried: 0 until the first episode ends
+    ended = [0, 0, 0, 3, 0, 2]
+    assert training_curve(returns, ended, steps_per_update=100, every=2) == [(400, 12.0), (600, 15.0)]
+    assert training_curve(returns, [0] * 6, steps_per_update=100, every=2) == []
+
+
 def test_pooled_mean_and_std_are_those_of_all_episodes():
     from experiments import report
 
