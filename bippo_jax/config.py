@@ -293,10 +293,12 @@ class Config:
 _PRESET_VALUES: dict[str, dict[str, Any]] = {
     "cpu": {},
     # The paper (OpenAI Baselines ppo2 on MuJoCo): 2048 steps per update, 32 minibatches
-    # of 64 steps, 10 epochs, lr 3e-4, eps 1e-5, γ 0.99, λ 0.95, clip 0.2, no entropy
-    # bonus, λv = λp = 1, gradient norm clipped at 0.5, 2M steps, 1000-step episodes.
+    # of 64 steps, 10 epochs, lr 3e-4 annealed linearly to 0, eps 1e-5, γ 0.99, λ 0.95,
+    # clip 0.2, no entropy bonus, λv = λp = 1, gradient norm clipped at 0.5, 2M steps,
+    # 1000-step episodes.
     "paper": dict(
         episode_length=1000,
+        lr_schedule="linear",
         mechanism="mar",
         total_steps=2_000_000,
         num_envs=8,
@@ -476,14 +478,25 @@ def make_config(overrides: dict[str, Any] | None = None) -> Config:
 RESUMABLE_KEYS = ("total_steps", "log_every", "out_dir", "checkpoint_every", "keep_checkpoints", "tensorboard")
 
 
+# Keys added after runs were saved, with the value that reproduces what such a run computed
+# (a preset may since set another: the paper preset anneals the learning rate since 2026-12-23).
+ADDED_KEYS: dict[str, Any] = {"lr_schedule": "constant"}
+
+
+def saved_config(saved: dict[str, Any]) -> Config:
+    """The Config of a saved run (a checkpoint's ``config``): keys it predates take their
+    ``ADDED_KEYS`` value, not the preset's current one, so it restores as it trained."""
+    return make_config({**{k: v for k, v in ADDED_KEYS.items() if k not in saved}, **saved})
+
+
 def resume_config(saved: dict[str, Any], overrides: dict[str, Any]) -> Config:
     """The config of a resumed run: the checkpoint's ``saved`` one with ``overrides`` applied.
 
     Overrides may change only ``RESUMABLE_KEYS`` (e.g. ``total_steps`` to train longer);
     any other key given with a different value raises ConfigError naming every such key.
     """
-    original = make_config(saved)
-    resumed = make_config({**saved, **overrides})
+    original = saved_config(saved)
+    resumed = saved_config({**saved, **overrides})
     differing = [
         f"{f.name} (checkpoint {getattr(original, f.name)!r}, given {getattr(resumed, f.name)!r})"
         for f in dataclasses.fields(Config)

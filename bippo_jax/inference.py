@@ -23,7 +23,7 @@ import jax.numpy as jnp
 
 from bippo_jax import checkpoint, normalization, policy
 from bippo_jax.agent import Agent
-from bippo_jax.config import Config, ConfigError, make_config
+from bippo_jax.config import Config, ConfigError, saved_config
 from bippo_jax.methods.base import StepInput
 from bippo_jax.rollout import Corruption, noise_variance
 
@@ -58,7 +58,7 @@ def load_run(run_dir: str, which: str = "latest", seed_index: int = 0) -> Traine
     from bippo_jax.runner import program_config, programs  # the trainer's pieces, not its host loop
 
     info = checkpoint.find(run_dir, which)
-    config = make_config(checkpoint.read_meta(info.path)["config"])
+    config = saved_config(checkpoint.read_meta(info.path)["config"])
     if not 0 <= seed_index < config.num_seeds:
         raise ConfigError(
             f"seed_index={seed_index}: the run has {config.num_seeds} seed(s); use 0..{config.num_seeds - 1}"

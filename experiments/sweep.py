@@ -116,6 +116,7 @@ LAYOUTS = {
     ),
     "gpu": dict(
         preset="paper",
+        lr_schedule="constant",  # the preset's before 2026-12-23
         total_steps=2_000_000,
         num_envs=256,
         unroll_length=32,

@@ -14,7 +14,7 @@ import numpy as np
 import optax
 import pytest
 
-from bippo_jax.config import ConfigError, make_config
+from bippo_jax.config import ConfigError, make_config, resume_config, saved_config
 from bippo_jax.train import make_optimizer, make_trainer, step_size_schedule
 
 STEPS_PER_UPDATE, NUM_UPDATES = 3, 4
@@ -69,3 +69,11 @@ def test_each_phase_anneals_to_zero_at_the_last_update():
         assert float(step_size_schedule(config, steps)(jnp.asarray(count))) == 0.0, part
         last = float(step_size_schedule(config, steps)(jnp.asarray(count - 1)))
         assert last == pytest.approx(config.learning_rate / config.num_updates), part
+
+
+def test_a_run_saved_before_the_key_existed_restores_with_its_constant_rate():
+    saved = make_config({"preset": "paper"}).to_dict()
+    assert saved.pop("lr_schedule") == "linear"  # the paper preset anneals now
+    assert saved_config(saved).lr_schedule == "constant"
+    assert resume_config(saved, {"total_steps": "4e6"}).lr_schedule == "constant"
+    assert saved_config({**saved, "lr_schedule": "linear"}).lr_schedule == "linear"
