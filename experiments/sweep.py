@@ -147,7 +147,11 @@ LAYOUTS = {
 # them. Swimmer: at the layout's lr 3e-4 every method's evaluations peaked at the first one
 # and fell (the oracle 31.8 → −20.8 by 819,200 steps); at 1e-4 they rise steadily for BI, EI
 # and the oracle alike (results/sweep_cpu_swimmer_lr1e-4/, session 28).
+# Reacher: Gym's Reacher-v2, the paper's task, ends an episode after 50 steps (its
+# TimeLimit), Brax's after episode_length; Table 1's −7 is a 50-step return, so the paper
+# layout runs Reacher's 50-step episodes (the reward, −‖fingertip − target‖ − ‖a‖², is Gym's).
 TASK_OVERRIDES = {
+    "paper": {"reacher": dict(episode_length=50)},
     "gpu": {"swimmer": dict(learning_rate=1e-4)},
 }
 

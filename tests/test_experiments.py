@@ -148,6 +148,9 @@ def test_a_task_override_changes_its_task_only_and_yields_to_set():
     assert make_config(sweep.program_overrides("gpu", "hopper", "bi", None, {})).learning_rate == 3e-4
     assert sweep.program_overrides("gpu", "swimmer", "ppo", None, {"learning_rate": 3e-4})["learning_rate"] == 3e-4
     assert "learning_rate" not in sweep.program_overrides("tiny", "swimmer", "bi", None, {})
+    # the paper layout: Reacher's episodes are Gym's 50 steps, every other task's the layout's 1000
+    assert make_config(sweep.program_overrides("paper", "reacher", "ppo", None, {})).episode_length == 50
+    assert make_config(sweep.program_overrides("paper", "hopper", "ppo", None, {})).episode_length == 1000
     # the report names each task's rate where they differ
     configs = [{"config": {"env": task, "learning_rate": lr}} for task, lr in (("hopper", 3e-4), ("swimmer", 1e-4))]
     assert report._learning_rates(configs) == "hopper 0.0003, swimmer 0.0001"
