@@ -109,6 +109,7 @@ class Config:
         of num_updates steps with α_u = learning_rate · (1 − u / num_updates), constant
         within an update and reaching learning_rate / num_updates at the last one, as
         Baselines' ppo2 anneals its MuJoCo runs (``lr=lambda f: 3e-4 * f``, f = 1 − u / U).
+        A run resumed with another total_steps anneals over the new num_updates from there.
       normalize_rewards: divide rewards by the running std of the discounted return
         (OpenAI Baselines' VecNormalize, which the paper's PPO used).
       normalize_observations: running mean/std over *observed* entries only.
