@@ -11,6 +11,8 @@ Writes into DIR:
   execution.csv   seconds per episode, one env: agent + env, and the agent alone
   fig2_<task>.png   episode reward per setting and method (the paper's Fig. 2)
   figB1_<task>.png  imputation MSE per setting and method (the paper's Fig. B1)
+  clean_<task>.png  the clean setting's evaluation curves (bi, ei, ppo) against the
+                  paper's threshold and its PPO's maximum
   episode_<task>.png  one BI-PPO episode: true state, observations (missing steps marked),
                   belief mean ± 2σ, for the three dimensions that vary most
   table1.md       clean observations: maximum reward within the run's steps and steps to the
@@ -133,6 +135,42 @@ def bar_figure(rows: list[dict], task: str, mean_key: str, std_key: str | None, 
     ax.set_ylabel(ylabel)
     ax.set_title(task)
     ax.legend(fontsize=7, ncol=len(methods), loc="upper center", bbox_to_anchor=(0.5, -0.18))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def clean_curve_figure(curves: list[dict], task: str, path: str) -> bool:
+    """The clean setting's evaluation curves of Table 1's methods (seed mean ± 1 std over
+    seeds), with the paper's threshold and its PPO's maximum reward as lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = [m for m in TABLE_METHODS if _clean(curves, task, m)]
+    if not methods:
+        return False
+    fig, ax = plt.subplots(figsize=(6.0, 3.6))
+    for method in methods:
+        per_step: dict[int, list[float]] = defaultdict(list)
+        for c in _clean(curves, task, method):
+            per_step[c["env_steps"]].append(c["eval_reward"])
+        steps = np.asarray(sorted(per_step))
+        mean = np.asarray([np.mean(per_step[s]) for s in steps])
+        std = np.asarray([np.std(per_step[s]) for s in steps])
+        label = f"{method.upper()}-PPO" if method != "ppo" else "PPO (oracle)"
+        ax.plot(steps, mean, label=f"{label}, {len(per_step[steps[0]])} seeds")
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+    paper = read_paper_table().get(task)
+    if paper:
+        ax.axhline(float(paper["threshold"]), color="k", ls=":", lw=1, label="paper's threshold")
+        ax.axhline(float(paper["ppo_max_reward"]), color="k", ls="--", lw=1, label="paper's PPO, max (Gym)")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("evaluation reward (clean)")
+    ax.set_title(task)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -314,6 +352,8 @@ def write_all(out: str) -> None:
             sampled, task, "sampled_imputation_mse_mean", "sampled_imputation_mse_std", label, mse
         ):
             figures.append(f"figB1_sampled_{task}.png")
+        if clean_curve_figure(curves, task, os.path.join(out, f"clean_{task}.png")):
+            figures.append(f"clean_{task}.png")
         bi = next((p for p in programs if p["task"] == task and p["method"] == "bi"), None)
         npz = os.path.join(out, f"{task}_bi_episode.npz")
         if (

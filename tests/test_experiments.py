@@ -372,3 +372,16 @@ def test_sweep_probe_predicts_a_program_from_its_timed_parts():
     assert p["train"] == pytest.approx(config.num_updates * r["train_s"])
     assert p["evaluate"] == pytest.approx(r["num_evals"] * r["eval_s"] * config.episode_length / r["eval_steps"])
     assert p["total"] == pytest.approx(p["train"] + p["evaluate"] + p["execute"]) and p["total"] > 0
+
+
+def test_clean_curve_figure_draws_table1_methods_and_skips_a_task_without_them(tmp_path):
+    from experiments import report
+
+    curves = [
+        dict(task="swimmer", method="ppo", eta=0.0, sigma=0.0, seed=s, env_steps=step, eval_reward=10.0 * s + step)
+        for s in range(2)
+        for step in (100, 200)
+    ]
+    assert report.clean_curve_figure(curves, "swimmer", str(tmp_path / "clean.png"))
+    assert (tmp_path / "clean.png").stat().st_size > 0
+    assert not report.clean_curve_figure(curves, "hopper", str(tmp_path / "none.png"))
