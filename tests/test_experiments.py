@@ -354,6 +354,10 @@ def test_sweep_probe_rejects_bad_arguments_by_name(capsys):
         assert name in capsys.readouterr().err
     assert sweep_probe.main(["--tiny", "--method", "nope"]) == 2  # before anything compiles
     assert "method" in capsys.readouterr().err
+    assert sweep_probe.main(["--tiny", "--set", "hidden_size=-1"]) == 2  # a --set value, named
+    assert "hidden_size=-1" in capsys.readouterr().err
+    assert sweep_probe.main(["--tiny", "--set", "hidden_size"]) == 2
+    assert "key=value" in capsys.readouterr().err
 
 
 def test_sweep_probe_predicts_a_program_from_its_timed_parts():
