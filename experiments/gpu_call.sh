@@ -4,7 +4,7 @@
 # seconds. Run the same command again in chained calls on the same warm machine until the
 # sweep reports nothing paused: the state in /tmp/sweep_state does not outlive the machine.
 #   GIT_COMMIT=$(git rev-parse --short HEAD) TASK=hopper METHODS=bi,ei,ppo bash experiments/gpu_call.sh
-# Needs the wheels in .whl (see the README's GPU section); writes into OUT_DIR (default /tmp/out).
+# Needs brax, mujoco-mjx and distrax as wheels in .whl (benchmarks/README.md, "On the GPU"); writes into OUT_DIR (default /tmp/out).
 set -u
 OUT_DIR=${OUT_DIR:-/tmp/out}
 mkdir -p "$OUT_DIR"
