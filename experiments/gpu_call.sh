@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# One device call of the sweep at the paper layout: TASK's METHODS programs, SEEDS seeds,
+# One GPU job of the sweep at the paper layout: TASK's METHODS programs, SEEDS seeds,
 # trained side by side on one GPU (each one's execution timed alone), paused after PAUSE
-# seconds. Run the same command again in chained calls on the same warm machine until the
+# seconds. Run the same command again on the same machine until the
 # sweep reports nothing paused: the state in /tmp/sweep_state does not outlive the machine.
 #   GIT_COMMIT=$(git rev-parse --short HEAD) TASK=hopper METHODS=bi,ei,ppo bash experiments/gpu_call.sh
 # Needs brax, mujoco-mjx and distrax as wheels in .whl (benchmarks/README.md, "On the GPU"); writes into OUT_DIR (default /tmp/out).
