@@ -20,9 +20,10 @@ samples per update in 32 minibatches of 64 steps and 10 epochs: 976 updates and 
 gradient steps in 2M env steps, as Baselines' ppo2 takes. The samples come from 64 envs ×
 32 steps (Baselines: 1 × 2,048) so that a GPU takes 32 sequential env steps per update;
 GAE is cut every 32 steps and bootstrapped from V (``results/paper_layout_cpu_hopper/``:
-on the CPU the Hopper oracle peaked as at 8 × 256 in 4 of 5 seeds). Every method's carried state is re-filtered once per epoch
-with that epoch's parameters (``refilter=epoch``; DR and ADR unroll their LSTM per
-minibatch). An evaluation of 10 episodes every 61 updates (16 in a run).
+on the CPU the Hopper oracle peaked as at 8 × 256 in 4 of 5 seeds). Every method's
+carried state is re-filtered once per epoch with that epoch's parameters
+(``refilter=epoch``; DR and ADR unroll their LSTM per minibatch). An evaluation of 10
+episodes every 61 updates (16 in a run).
 
 ``--layout gpu`` is the earlier layout that kept the grid's sequential steps few: 256 envs ×
 32 steps = 8,192 steps per update, 8 minibatches of 64 sequences of 16 steps, 4 epochs,
