@@ -410,7 +410,9 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
     # One Adam state for all parameters (the joint update), or one per phase (model_epochs > 0),
     # each annealed over its own gradient steps per update.
     optimizer = make_optimizer(config, config.update_epochs * config.num_minibatches)
-    model_optimizer = make_optimizer(config, max(1, config.model_epochs) * config.num_minibatches)
+    model_optimizer = (
+        make_optimizer(config, config.model_epochs * config.num_minibatches) if config.model_epochs else optimizer
+    )
     num_chunks = config.unroll_length // config.seq_len
     num_sequences = config.num_sequences
     minibatch_size = num_sequences // config.num_minibatches

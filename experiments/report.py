@@ -154,14 +154,10 @@ def clean_curve_figure(curves: list[dict], task: str, path: str) -> bool:
         return False
     fig, ax = plt.subplots(figsize=(6.0, 3.6))
     for method in methods:
-        per_step: dict[int, list[float]] = defaultdict(list)
-        for c in _clean(curves, task, method):
-            per_step[c["env_steps"]].append(c["eval_reward"])
-        steps = np.asarray(sorted(per_step))
-        mean = np.asarray([np.mean(per_step[s]) for s in steps])
-        std = np.asarray([np.std(per_step[s]) for s in steps])
+        steps, values = _by_step(_clean(curves, task, method), "eval_reward")
+        mean, std = np.asarray([np.mean(v) for v in values]), np.asarray([np.std(v) for v in values])
         label = f"{method.upper()}-PPO" if method != "ppo" else "PPO (oracle)"
-        ax.plot(steps, mean, label=f"{label}, {len(per_step[steps[0]])} seeds")
+        ax.plot(steps, mean, label=f"{label}, {len(values[0])} seeds")
         ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
     paper = read_paper_table().get(task)
     if paper:
@@ -218,12 +214,19 @@ def read_paper_table() -> dict[str, dict]:
         return {row["task"]: row for row in csv.DictReader(f)}
 
 
-def _first_step_over(points: list[dict], key: str, threshold: float) -> float:
-    """The first env step at which the seed-mean of ``key`` reaches ``threshold`` (inf if never)."""
+def _by_step(points: list[dict], key: str) -> tuple[list[int], list[list[float]]]:
+    """(the env steps in order, each step's ``key`` values over seeds)."""
     per_step: dict[int, list[float]] = defaultdict(list)
     for c in points:
         per_step[c["env_steps"]].append(c[key])
-    return next((s for s in sorted(per_step) if np.mean(per_step[s]) >= threshold), math.inf)
+    steps = sorted(per_step)
+    return steps, [per_step[s] for s in steps]
+
+
+def _first_step_over(points: list[dict], key: str, threshold: float) -> float:
+    """The first env step at which the seed-mean of ``key`` reaches ``threshold`` (inf if never)."""
+    steps, values = _by_step(points, key)
+    return next((s for s, v in zip(steps, values, strict=True) if np.mean(v) >= threshold), math.inf)
 
 
 def _clean(points: list[dict], task: str, method: str) -> list[dict]:
@@ -243,13 +246,10 @@ def table1(rows: list[dict], curves: list[dict], train_curves: list[dict] = ()) 
             points = _clean(curves, task, method)
             if not points:
                 continue
-            per_step: dict[int, list[float]] = defaultdict(list)
-            for c in points:
-                per_step[c["env_steps"]].append(c["eval_reward"])
-            steps = sorted(per_step)
-            curve = [float(np.mean(per_step[s])) for s in steps]
+            _, values = _by_step(points, "eval_reward")
+            curve = [float(np.mean(v)) for v in values]
             threshold = float(paper[task]["threshold"]) if task in paper else math.nan
-            seeds = len(per_step[steps[0]])
+            seeds = len(values[0])
             entry = dict(task=task, method=method, seeds=seeds, max_reward=max(curve), threshold=threshold)
             best = defaultdict(lambda: -math.inf)  # each seed's best evaluation
             for c in points:

@@ -162,15 +162,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     from bippo_jax.config import ConfigError, make_config, parse_overrides
 
-    try:
-        extra = parse_overrides(args.set)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    overrides = program_overrides(args.layout, args.task, args.method, args.steps, extra)
     settings = settings_for(args.method, args.eta_list, args.sigma_list, clean=True)
-    try:
-        config = make_config(overrides)  # every bad key or size is named here, before compiling
+    try:  # every bad key or size is named here, before compiling
+        overrides = program_overrides(args.layout, args.task, args.method, args.steps, parse_overrides(args.set))
+        config = make_config(overrides)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
