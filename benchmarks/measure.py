@@ -231,7 +231,8 @@ def measure_ceiling(sizes: Sizes, env_name: str, num_envs: int, corrupt: bool) -
             action = jax.random.uniform(k_action, (num_envs, action_dim), minval=-1.0, maxval=1.0)
             state = env.step(state, action)
             if corrupt:  # x_{t+1} from s_{t+1} and (x_t, a_t), as the rollout draws it
-                obs, _ = draw_observation(k_obs, state.obs, obs, action, setting)
+                keep = jnp.ones_like(obs, bool)  # MAR reads neither the previous mask nor `first`
+                obs, _ = draw_observation(k_obs, state.obs, obs, action, keep, state.done.astype(bool), setting)
             return (state, obs), None
 
         init = (state, jnp.zeros((num_envs, obs_dim)))

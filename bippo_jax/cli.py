@@ -84,9 +84,10 @@ def main(argv: list[str] | None = None) -> int:
 
     from bippo_jax import run_io
 
+    mechanism = f"burst{config.burst_length:g}" if config.mechanism == "burst" else config.mechanism
     try:
         if resume_dir is None:
-            name = f"{config.env}-{config.method}-{config.mechanism}-eta{config.eta:g}-sigma{config.sigma:g}"
+            name = f"{config.env}-{config.method}-{mechanism}-eta{config.eta:g}-sigma{config.sigma:g}"
             run_dir = run_io.make_run_dir(config.out_dir, name)
         else:
             run_dir = run_io.check_writable(resume_dir)
@@ -99,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     from bippo_jax import runner
 
     print(
-        f"bippo_jax: env={config.env} method={config.method} {config.mechanism} eta={config.eta:g} "
+        f"bippo_jax: env={config.env} method={config.method} {mechanism} eta={config.eta:g} "
         f"sigma={config.sigma:g} preset={config.preset} seeds={config.num_seeds} "
         f"updates={config.num_updates} x {config.steps_per_update:,} steps on {jax.default_backend()}",
         flush=True,

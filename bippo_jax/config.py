@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from typing import Any
 
 ENV_NAMES = (
@@ -27,7 +28,7 @@ ENV_NAMES = (
     "humanoid",
 )
 METHOD_NAMES = ("bi", "ppo", "zero", "fa", "bmi", "ei", "dr", "adr")
-MECHANISMS = ("mcar", "mar")
+MECHANISMS = ("mcar", "mar", "burst", "dead")  # bippo_jax.corruption.MECHANISMS
 BELIEF_FEATURES = ("mean", "diag", "cholesky")
 BACKENDS = ("auto", "mjx", "generalized", "positional", "spring")
 PRESETS = ("auto", "cpu", "paper", "gpu")
@@ -59,8 +60,15 @@ class Config:
         the same observations and steps as Brax's full ``mjx.forward``, a smaller program to
         compile); false keeps Brax's reset.
     Corruption (paper §"Generative Model"): x = (s + ε) ⊙ w, √Σε = σ·0.01·I
-      mechanism: ``mcar`` (w_i ~ Bernoulli(1-η)) or ``mar`` (the paper's mechanism).
+      mechanism: ``mcar`` (w_i ~ Bernoulli(1-η)), ``mar`` (the paper's mechanism),
+        ``burst`` (each sensor a working/failed Markov chain: redrawn with probability 1/L
+        each step, failed with probability η at every step; L = 1 is ``mcar``) or ``dead``
+        (each sensor fails with probability η for a whole episode); see
+        ``bippo_jax.corruption``.
       eta: missing ratio η ∈ [0, 1). sigma: noise factor σ ≥ 0.
+      burst_length: L ≥ 1 of ``burst``, the mean number of steps between redraws of a
+        sensor's state (a failure then lasts L/(1-η) steps on average); only with
+        mechanism=burst.
     Method
       method: ``bi`` (BI-PPO), ``ppo`` (oracle on clean observations), ``zero``
         (PPO on the zero-filled corrupted observation), and the paper's baselines
@@ -196,6 +204,7 @@ class Config:
     mechanism: str = "mcar"
     eta: float = 0.1
     sigma: float = 1.0
+    burst_length: float = 1.0
 
     method: str = "bi"
     belief_features: str = "diag"
@@ -538,6 +547,18 @@ def check_corruption(etas, sigmas) -> None:
             raise ConfigError(f"sigma={sigma}: the noise factor must be >= 0")
 
 
+def check_burst_length(mechanism: str, burst_length: float) -> None:
+    """ConfigError unless L is a finite number >= 1, given (≠ 1) only with mechanism=burst."""
+    is_number = isinstance(burst_length, (int, float)) and not isinstance(burst_length, bool)
+    if not is_number or not 1.0 <= burst_length < math.inf:
+        raise ConfigError(f"burst_length={burst_length!r}: must be a finite number >= 1 (1 = a fresh mask every step)")
+    if burst_length != 1.0 and mechanism != "burst":
+        raise ConfigError(
+            f"burst_length={burst_length:g} with mechanism={mechanism!r}: the burst length belongs to "
+            "mechanism=burst; set mechanism=burst or drop burst_length"
+        )
+
+
 def validate(config: Config) -> None:
     """Raises ConfigError naming the first bad key; checks sizes divide."""
     c = config
@@ -558,6 +579,7 @@ def validate(config: Config) -> None:
     if c.env == "swimmer" and c.resolved_backend == "mjx":
         raise ConfigError("backend='mjx' has no swimmer in Brax; use backend=generalized")
     check_corruption([c.eta], [c.sigma])
+    check_burst_length(c.mechanism, c.burst_length)
     for key in (
         "episode_length",
         "action_repeat",

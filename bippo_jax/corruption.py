@@ -4,7 +4,7 @@
 (dynamic missingness; 1 = observed). Missing slots hold zeros and are marked by the dense
 mask, so shapes never change and no NaN is ever produced.
 
-Mechanisms (``mechanism`` is static; η and σ are array leaves):
+Mechanisms (``mechanism`` is static; η, σ and the burst length L are array leaves):
 - ``mcar``: w_i ~ Bernoulli(1 − η), independently.
 - ``mar`` (the paper's experiment): P(w_i = 1) = (1 − min(g(x̄ᵀβ1,i + aᵀβ2,i + β3,i), ζ))·(1 − ζ),
   g = sigmoid, β ~ N(0, 1) drawn once per run, and η = 1 − (1 − ζ)² is the user-facing
@@ -13,6 +13,21 @@ Mechanisms (``mechanism`` is static; η and σ are array leaves):
   We condition on the **previous** observation x̄ = x_{t−1} (zeros where it was missing)
   and the previous action a_{t−1}: the mechanism stays causal and MAR, since it depends
   only on values the agent has already seen. Both are zero at an episode's first step.
+- ``burst`` (sensor failures that last): each dimension's sensor is a two-state Markov
+  chain (working ↔ failed). At an episode's first step it fails with probability η; after
+  that, with probability 1/L its state is redrawn (failed with probability η), otherwise it
+  keeps the previous step's state:
+
+      P(w_t,i = 0 | w_{t−1,i}) = (1 − 1/L)·[w_{t−1,i} = 0] + η/L.
+
+  The chain starts in, and keeps, its stationary law: P(w_t,i = 0) = η at every step. Its
+  lag-k correlation is (1 − 1/L)^k, a failure lasts on average L/(1 − η) steps and the
+  sensor works on average L/η steps between failures. L = 1 redraws every step: exactly
+  ``mcar``. (L is the mean time between redraws rather than the mean failure length so
+  that L = 1 is MCAR; MCAR's own failures last 1/(1 − η) steps on average.)
+- ``dead`` (a sensor that is broken for the whole episode): at an episode's first step each
+  dimension fails with probability η and stays as it is until the episode ends: ``burst``
+  with L = ∞. The noise ε_t is still drawn every step.
 
 All functions are unbatched (one environment); the trainer vmaps them.
 """
@@ -25,6 +40,8 @@ import jax
 import jax.numpy as jnp
 
 NOISE_SCALE = 0.01  # √Σε = σ · NOISE_SCALE · I, as in the paper
+MECHANISMS = ("mcar", "mar", "burst", "dead")  # config.MECHANISMS (config imports no JAX)
+PERSISTENT = ("burst", "dead")  # whose mask depends on the previous one
 
 
 class MarCoefficients(NamedTuple):
@@ -61,8 +78,13 @@ def missing_probability(
     prev_obs: jax.Array,
     prev_action: jax.Array,
     coefficients: MarCoefficients,
+    prev_mask: jax.Array | None = None,
+    first: jax.Array | bool = True,
+    burst_length: jax.Array | float | None = None,
 ) -> jax.Array:
-    """P(w_i = 0) for each dimension [D], given x̄ = x_{t−1} [D] and a_{t−1} [A]."""
+    """P(w_i = 0) for each dimension [D], given x̄ = x_{t−1} [D] and a_{t−1} [A] (``mar``), or
+    the previous mask w_{t−1} [D], whether this is an episode's first step and L (``burst``,
+    ``dead``: L = ∞)."""
     obs_dim = prev_obs.shape[-1]
     if mechanism == "mcar":
         return jnp.full((obs_dim,), eta, dtype=prev_obs.dtype)
@@ -71,7 +93,14 @@ def missing_probability(
         logits = prev_obs @ coefficients.obs + prev_action @ coefficients.action + coefficients.bias
         p_observed = (1.0 - jnp.minimum(jax.nn.sigmoid(logits), zeta)) * (1.0 - zeta)
         return 1.0 - p_observed
-    raise ValueError(f"unknown missing mechanism {mechanism!r}; allowed: mcar, mar")
+    if mechanism in PERSISTENT:
+        if prev_mask is None:
+            raise ValueError(f"mechanism {mechanism!r} needs the previous mask (prev_mask)")
+        redraw = 0.0 if mechanism == "dead" else 1.0 / burst_length
+        was_missing = jnp.logical_not(prev_mask).astype(prev_obs.dtype)
+        p_later = (1.0 - redraw) * was_missing + redraw * eta
+        return jnp.where(first, jnp.full((obs_dim,), eta, dtype=prev_obs.dtype), p_later)
+    raise ValueError(f"unknown missing mechanism {mechanism!r}; allowed: {', '.join(MECHANISMS)}")
 
 
 def corrupt(

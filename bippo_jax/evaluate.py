@@ -44,7 +44,7 @@ import numpy as np
 from bippo_jax import normalization
 from bippo_jax.agent import Agent
 from bippo_jax.belief import Belief
-from bippo_jax.config import Config, ConfigError, check_corruption, parse_overrides
+from bippo_jax.config import MECHANISMS, Config, ConfigError, check_burst_length, check_corruption, parse_overrides
 from bippo_jax.rollout import (
     Corruption,
     EpisodeMetrics,
@@ -82,11 +82,21 @@ def execute(
     )
 
 
-def with_setting(setting: Corruption, eta=None, sigma=None) -> Corruption:
-    """The same corruption (mechanism, MAR coefficients β) at another η and/or σ."""
+def with_setting(setting: Corruption, eta=None, sigma=None, mechanism=None, burst_length=None) -> Corruption:
+    """The same corruption (MAR coefficients β) at another η, σ, mechanism and/or L; the
+    mechanism is static (a program per mechanism), η, σ and L can be traced."""
     eta = setting.eta if eta is None else jnp.asarray(eta, jnp.float32)
     sigma = setting.sigma if sigma is None else jnp.asarray(sigma, jnp.float32)
-    return setting.replace(eta=eta, sigma=sigma)
+    mechanism = setting.mechanism if mechanism is None else mechanism
+    if mechanism != "burst":
+        burst_length = None
+    elif burst_length is None:
+        burst_length = setting.burst_length
+        if burst_length is None:
+            raise ConfigError("mechanism=burst needs a burst length: give burst_length=")
+    else:
+        burst_length = jnp.asarray(burst_length, jnp.float32)
+    return setting.replace(eta=eta, sigma=sigma, mechanism=mechanism, burst_length=burst_length)
 
 
 # ---- the paper's protocol: train, keep the best, execute it ---------------------------------
@@ -378,6 +388,45 @@ def summarize(episodes: EpisodeMetrics) -> dict[str, float]:
     }
 
 
+class TestSetting(NamedTuple):
+    """One corruption a saved policy is executed under."""
+
+    mechanism: str
+    eta: float
+    sigma: float
+    burst_length: float | None  # L for ``burst``; None for the other mechanisms
+
+
+def test_settings(
+    config: Config,
+    etas: Sequence[float] | None = None,
+    sigmas: Sequence[float] | None = None,
+    mechanisms: Sequence[str] | None = None,
+    burst_lengths: Sequence[float] | None = None,
+) -> list[TestSetting]:
+    """mechanisms × η × σ (× L for ``burst``), each defaulting to the run's own; ConfigError
+    naming the key on a value that is not allowed, or on ``burst`` without a burst length."""
+    etas = [config.eta] if etas is None else list(etas)
+    sigmas = [config.sigma] if sigmas is None else list(sigmas)
+    mechanisms = [config.mechanism] if mechanisms is None else list(mechanisms)
+    check_corruption(etas, sigmas)
+    for mechanism in mechanisms:
+        if mechanism not in MECHANISMS:
+            raise ConfigError(f"mechanism={mechanism!r} is unknown; allowed: {', '.join(MECHANISMS)}")
+    if burst_lengths is None:
+        burst_lengths = [config.burst_length] if config.mechanism == "burst" else None
+    if "burst" in mechanisms and burst_lengths is None:
+        raise ConfigError(f"mechanism=burst: the run trained under {config.mechanism}; give burst_length=, e.g. 1,5,20")
+    for length in burst_lengths or []:
+        check_burst_length("burst", length)
+    settings = []
+    for mechanism in mechanisms:
+        lengths = burst_lengths if mechanism == "burst" else [None]
+        for eta, sigma, length in itertools.product(etas, sigmas, lengths):
+            settings.append(TestSetting(mechanism, eta, sigma, length))
+    return settings
+
+
 def evaluate_run(
     run_dir: str,
     which: str = "best",
@@ -388,14 +437,17 @@ def evaluate_run(
     seed_index: int = 0,
     timing: bool = True,
     actions: str = "mean",
+    mechanisms: Sequence[str] | None = None,
+    burst_lengths: Sequence[float] | None = None,
 ) -> list[dict[str, Any]]:
-    """Executes a saved run's policy under every (η, σ) of ``etas × sigmas`` (default: its own).
+    """Executes a saved run's policy under every test setting (``test_settings``: mechanisms ×
+    η × σ, × L for ``burst``; default: the run's own).
 
-    All settings run in one compiled program with the same key (common random numbers:
-    the same initial states; the masks and noise differ only through η and σ). ``actions``:
-    ``mean`` (the policy mean, the protocol's default) or ``sampled`` (as in training; see
-    ``execute``). Returns one row per setting: the ``summarize`` fields, and
-    ``episode_s``/``model_s`` if ``timing`` (always timed with the mean action).
+    The settings of one mechanism run in one compiled program, all with the same key (common
+    random numbers: the same initial states; the masks and noise differ only through the
+    setting). ``actions``: ``mean`` (the policy mean, the protocol's default) or ``sampled``
+    (as in training; see ``execute``). Returns one row per setting: the ``summarize``
+    fields, and ``episode_s``/``model_s`` if ``timing`` (always timed with the mean action).
     """
     if actions not in ACTIONS:
         raise ConfigError(f"actions={actions!r}: allowed: {', '.join(ACTIONS)}")
@@ -404,32 +456,37 @@ def evaluate_run(
 
     run = load_run(run_dir, which, seed_index)
     config = run.config
-    etas = [config.eta] if etas is None else list(etas)
-    sigmas = [config.sigma] if sigmas is None else list(sigmas)
-    check_corruption(etas, sigmas)
-    grid = list(itertools.product(etas, sigmas))
+    grid = test_settings(config, etas, sigmas, mechanisms, burst_lengths)
     env = env_from_config(config)
     key = jax.random.PRNGKey(seed)
+    deterministic = actions == "mean"
+    episodes_of: dict[TestSetting, EpisodeMetrics] = {}
+    for mechanism in dict.fromkeys(g.mechanism for g in grid):
+        group = [g for g in grid if g.mechanism == mechanism]
 
-    def one(eta, sigma):
-        setting = with_setting(run.setting, eta, sigma)
-        deterministic = actions == "mean"
-        return execute(
-            env, run.agent, run.params, run.norm, setting, key, num_episodes, config.episode_length, deterministic
-        )
+        def one(eta, sigma, length, mechanism=mechanism):
+            setting = with_setting(run.setting, eta, sigma, mechanism, length if mechanism == "burst" else None)
+            return execute(
+                env, run.agent, run.params, run.norm, setting, key, num_episodes, config.episode_length, deterministic
+            )
 
-    grid_eta = jnp.asarray([g[0] for g in grid], jnp.float32)
-    grid_sigma = jnp.asarray([g[1] for g in grid], jnp.float32)
-    episodes = jax.jit(jax.vmap(one))(grid_eta, grid_sigma)
+        etas_, sigmas_ = (jnp.asarray([getattr(g, f) for g in group], jnp.float32) for f in ("eta", "sigma"))
+        lengths = jnp.asarray([g.burst_length or 1.0 for g in group], jnp.float32)  # unread unless burst
+        episodes = jax.jit(jax.vmap(one))(etas_, sigmas_, lengths)
+        for i, g in enumerate(group):
+            episodes_of[g] = jax.tree.map(lambda x, i=i: x[i], episodes)
     rows = []
-    for i, (eta, sigma) in enumerate(grid):
-        row = {"env": config.env, "method": config.method, "mechanism": config.mechanism}
-        row.update(train_eta=config.eta, train_sigma=config.sigma, eta=eta, sigma=sigma, episodes=num_episodes)
+    for g in grid:
+        row = {"env": config.env, "method": config.method, "mechanism": g.mechanism}
+        row.update(train_mechanism=config.mechanism, train_eta=config.eta, train_sigma=config.sigma)
+        if config.mechanism == "burst":
+            row["train_burst_length"] = config.burst_length
+        row.update(eta=g.eta, sigma=g.sigma, burst_length=g.burst_length, episodes=num_episodes)
         row["actions"] = actions
         row["checkpoint_update"] = run.checkpoint.update
-        row.update(summarize(jax.tree.map(lambda x, i=i: x[i], episodes)))
+        row.update(summarize(episodes_of[g]))
         if timing:
-            setting = with_setting(run.setting, eta, sigma)
+            setting = with_setting(run.setting, g.eta, g.sigma, g.mechanism, g.burst_length)
             row.update(time_execution(env, run.agent, run.params, run.norm, setting, key, config.episode_length))
         rows.append(row)
     return rows
@@ -438,14 +495,18 @@ def evaluate_run(
 USAGE = """usage: python -m bippo_jax.evaluate RUN_DIR [key=value ...]
 
 Executes a trained run's policy (the mean action, or sampled) for `episodes` episodes
-under each test setting eta x sigma, and prints and writes (RUN_DIR/eval.json, or out=)
-the episode reward (mean and std), the imputation MSE, the belief's calibration
-(BI-PPO: NLL per dimension and the fraction of true components inside +-2 std) and the
-execution time per episode.
+under each test setting mechanism x eta x sigma (x burst_length for burst), and prints
+and writes (RUN_DIR/eval.json, or out=) the episode reward (mean and std), the
+imputation MSE, the belief's calibration (BI-PPO: NLL per dimension and the fraction of
+true components inside +-2 std) and the execution time per episode.
 keys:
   which=best        checkpoint: best (by evaluation return), latest, or an update number
   eta=0,0.3,0.6     test missing ratios (default: the training one)
   sigma=0.1,1       test noise factors (default: the training one)
+  mechanism=burst,dead  test missing mechanisms: mcar, mar, burst, dead (default: the
+                    training one; one compile per mechanism)
+  burst_length=1,5,20   burst's L, the mean steps between redraws of a sensor's state
+                    (default: the training one, if it trained under burst)
   episodes=10       episodes per setting
   seed=0            the evaluation's PRNG seed
   seed_index=0      which seed of a multi-seed run
@@ -456,7 +517,8 @@ keys:
   out=FILE          where to write the JSON (default RUN_DIR/eval.json)
 """
 
-_KEYS = ("which", "eta", "sigma", "episodes", "seed", "seed_index", "actions", "timing", "out")
+_KEYS = ("which", "eta", "sigma", "mechanism", "burst_length", "episodes", "seed", "seed_index", "actions", "timing")
+_KEYS += ("out",)
 ACTIONS = ("mean", "sampled")
 
 
@@ -489,6 +551,15 @@ def parse_args(argv: Sequence[str]) -> tuple[str, dict[str, Any]]:
     if "sigma" in overrides:
         kwargs["sigmas"] = _floats("sigma", overrides["sigma"])
     check_corruption(kwargs.get("etas", []), kwargs.get("sigmas", []))
+    if "mechanism" in overrides:
+        kwargs["mechanisms"] = [m.strip() for m in overrides["mechanism"].split(",") if m.strip()]
+        for mechanism in kwargs["mechanisms"]:
+            if mechanism not in MECHANISMS:
+                raise ConfigError(f"mechanism={mechanism!r} is unknown; allowed: {', '.join(MECHANISMS)}")
+    if "burst_length" in overrides:
+        kwargs["burst_lengths"] = _floats("burst_length", overrides["burst_length"])
+        for length in kwargs["burst_lengths"]:
+            check_burst_length("burst", length)
     kwargs["num_episodes"] = _count("episodes", overrides.get("episodes", "10"), 1)
     kwargs["seed"] = _count("seed", overrides.get("seed", "0"), 0)
     kwargs["seed_index"] = _count("seed_index", overrides.get("seed_index", "0"), 0)
@@ -502,13 +573,14 @@ def parse_args(argv: Sequence[str]) -> tuple[str, dict[str, Any]]:
 
 def format_table(rows: Sequence[dict[str, Any]]) -> str:
     header = (
-        "| eta | sigma | reward | imputation MSE | belief NLL (mean) | belief NLL (median) | inside ±2σ "
-        "| steps without a density | episode s | model s |"
+        "| mechanism | L | eta | sigma | reward | imputation MSE | belief NLL (mean) | belief NLL (median) "
+        "| inside ±2σ | steps without a density | episode s | model s |"
     )
-    lines = [header, "|" + "---|" * 10]
+    lines = [header, "|" + "---|" * 12]
     for r in rows:
         timing = [f"{r[k]:.3f}" if k in r else "" for k in ("episode_s", "model_s")]
         lines.append(
+            f"| {r['mechanism']} | {'' if r['burst_length'] is None else format(r['burst_length'], 'g')} "
             f"| {r['eta']:g} | {r['sigma']:g} | {r['reward_mean']:.1f} ± {r['reward_std']:.1f} "
             f"| {r['imputation_mse_mean']:.4f} | {r['belief_nll']:.3f} | {r['belief_nll_median']:.3f} "
             f"| {r['belief_coverage']:.3f} | {r['belief_nll_invalid']:.4f} | " + " | ".join(timing) + " |"

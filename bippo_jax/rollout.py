@@ -25,11 +25,14 @@ from bippo_jax.methods.base import StepInput
 
 @struct.dataclass
 class Corruption:
-    """The run's corruption setting: η, σ and β are array leaves (so they can be vmapped)."""
+    """The run's corruption setting: η, σ, β and L are array leaves (so they can be vmapped)."""
 
     eta: jax.Array
     sigma: jax.Array
     mar: corruption.MarCoefficients
+    # L of the ``burst`` mechanism, None for the others (no leaf: the state of an ``mcar`` or
+    # ``mar`` run keeps the structure it had before ``burst`` existed, and its checkpoints load)
+    burst_length: jax.Array | None = None
     mechanism: str = struct.field(pytree_node=False, default="mcar")
 
 
@@ -74,15 +77,18 @@ def noise_variance(norm: normalization.NormStats, sigma: jax.Array) -> jax.Array
     return (corruption.noise_std(sigma) / normalization.std(norm)) ** 2
 
 
-def draw_observation(key, clean_obs, prev_obs, prev_action, setting: Corruption):
-    """Samples (x_t, w_t) for B environments from s_t and the previous x, a."""
+def draw_observation(key, clean_obs, prev_obs, prev_action, prev_mask, first, setting: Corruption):
+    """Samples (x_t, w_t) for B environments from s_t and the previous x, a, w
+    (``first`` [B]: x_t starts an episode)."""
     keys = jax.random.split(key, clean_obs.shape[0])
 
-    def one(k, s, x_prev, a_prev):
-        p_missing = corruption.missing_probability(setting.mechanism, setting.eta, x_prev, a_prev, setting.mar)
+    def one(k, s, x_prev, a_prev, w_prev, is_first):
+        p_missing = corruption.missing_probability(
+            setting.mechanism, setting.eta, x_prev, a_prev, setting.mar, w_prev, is_first, setting.burst_length
+        )
         return corruption.corrupt(k, s, p_missing, setting.sigma)
 
-    return jax.vmap(one)(keys, clean_obs, prev_obs, prev_action)
+    return jax.vmap(one)(keys, clean_obs, prev_obs, prev_action, prev_mask, first)
 
 
 def normalized_observations(norm: normalization.NormStats, raw_obs, mask, raw_clean) -> tuple[jax.Array, jax.Array]:
@@ -115,7 +121,10 @@ def reset(env, agent: Agent, params, key, num_envs: int, setting: Corruption) ->
     env_state = env.reset(jax.random.split(k_env, num_envs))
     zeros_obs = jnp.zeros_like(env_state.obs)
     zeros_action = jnp.zeros((num_envs, env.action_size))
-    raw_obs, mask = draw_observation(k_obs, env_state.obs, zeros_obs, zeros_action, setting)
+    all_first = jnp.ones((num_envs,), bool)
+    raw_obs, mask = draw_observation(
+        k_obs, env_state.obs, zeros_obs, zeros_action, jnp.ones_like(zeros_obs, bool), all_first, setting
+    )
     state = agent.initial_state(params)
     agent_state = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs,) + x.shape), state)
     return EnvCarry(
@@ -124,7 +133,7 @@ def reset(env, agent: Agent, params, key, num_envs: int, setting: Corruption) ->
         mask=mask,
         raw_clean=env_state.obs,
         prev_action=zeros_action,
-        is_first=jnp.ones((num_envs,), bool),
+        is_first=all_first,
         agent_state=agent_state,
         episode_return=jnp.zeros((num_envs,)),
     )
@@ -173,7 +182,7 @@ def env_step(
     )
     prev_obs = jnp.where(done[:, None], 0.0, carry.raw_obs)
     prev_action = jnp.where(done[:, None], 0.0, env_action)
-    raw_obs, mask = draw_observation(k_obs, env_state.obs, prev_obs, prev_action, setting)
+    raw_obs, mask = draw_observation(k_obs, env_state.obs, prev_obs, prev_action, carry.mask, done, setting)
 
     transition = Transition(
         inp=inp,

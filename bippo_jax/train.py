@@ -738,6 +738,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             eta=eta,
             sigma=sigma,
             mar=corruption.init_mar_coefficients(k_mar, obs_dim, action_dim),
+            burst_length=jnp.float32(config.burst_length) if config.mechanism == "burst" else None,
             mechanism=config.mechanism,
         )
         params = agent.init(k_params)

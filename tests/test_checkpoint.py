@@ -273,9 +273,33 @@ def test_evaluate_cli_executes_a_saved_run_under_test_settings(uninterrupted, tm
     assert sampled["imputation_mse_mean"] != corrupted["imputation_mse_mean"] and "episode_s" not in sampled
 
 
+def test_evaluate_cli_executes_under_other_mechanisms(uninterrupted, tmp_path):
+    from bippo_jax import evaluate
+
+    out = tmp_path / "mechanisms.json"
+    args = ["mechanism=mcar,burst,dead", "burst_length=1,20", "eta=0.6", "sigma=0", "episodes=2", "timing=false"]
+    assert evaluate.main([uninterrupted, *args, f"out={out}"]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["mechanism"], r["burst_length"]) for r in rows] == [
+        ("mcar", None),
+        ("burst", 1.0),
+        ("burst", 20.0),
+        ("dead", None),
+    ]
+    assert all(r["train_mechanism"] == "mcar" for r in rows)
+    mcar, burst_1, burst_20, dead = rows
+    # burst with L = 1 is MCAR, draw for draw under the same key
+    for key in ("reward_mean", "imputation_mse_mean", "belief_nll"):
+        assert burst_1[key] == mcar[key]
+    assert burst_20["imputation_mse_mean"] != mcar["imputation_mse_mean"] != dead["imputation_mse_mean"]
+
+
 @pytest.mark.parametrize(
     "args, message",
     [
+        (["mechanism=mnar"], "mechanism='mnar' is unknown; allowed: mcar, mar, burst, dead"),
+        (["mechanism=burst"], "mechanism=burst: the run trained under mcar; give burst_length="),
+        (["burst_length=0.5"], "burst_length=0.5: must be a finite number >= 1"),
         (["eta=1.0"], "eta=1.0: the missing ratio must lie in [0, 1)"),
         (["sigma=-1"], "sigma=-1.0: the noise factor must be >= 0"),
         (["episodes=0"], "episodes='0': expected an integer >= 1"),

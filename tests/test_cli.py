@@ -26,7 +26,7 @@ BAD_INPUTS = [
     (["num_envs=2.5"], "num_envs='2.5': expected an integer"),
     (["seq_len=48"], "seq_len=48 does not divide unroll_length=64"),
     (["num_minibatches=3"], "num_minibatches=3 does not divide the 64 sequences"),
-    (["mechanism=mnar"], "mechanism='mnar' is unknown; allowed: mcar, mar"),
+    (["mechanism=mnar"], "mechanism='mnar' is unknown; allowed: mcar, mar, burst, dead"),
     (["preset=tpu"], "preset='tpu' is unknown"),
     (["env=swimmer", "backend=mjx"], "backend='mjx' has no swimmer"),
     (["eta"], "argument 'eta' is not of the form key=value"),
