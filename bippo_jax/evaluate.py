@@ -111,6 +111,72 @@ class Snapshot(NamedTuple):
     update: jax.Array  # [] int32, the update after which they were evaluated
 
 
+class TestSetting(NamedTuple):
+    """One corruption a trained policy is executed under (η or σ None: the run's own)."""
+
+    __test__ = False  # not a pytest class, though its name starts with Test
+
+    mechanism: str
+    eta: float | None
+    sigma: float | None
+    burst_length: float | None  # L for ``burst``; None for the other mechanisms
+
+
+def settings_grid(
+    config: Config,
+    etas: Sequence[float] | None = None,
+    sigmas: Sequence[float] | None = None,
+    mechanisms: Sequence[str] | None = None,
+    burst_lengths: Sequence[float] | None = None,
+) -> list[TestSetting]:
+    """mechanisms × η × σ (× L for ``burst``), each defaulting to the run's own; ConfigError
+    naming the key on a value that is not allowed, or on ``burst`` without a burst length."""
+    etas = [config.eta] if etas is None else list(etas)
+    sigmas = [config.sigma] if sigmas is None else list(sigmas)
+    mechanisms = [config.mechanism] if mechanisms is None else list(mechanisms)
+    check_corruption(etas, sigmas)
+    for mechanism in mechanisms:
+        if mechanism not in MECHANISMS:
+            raise ConfigError(f"mechanism={mechanism!r} is unknown; allowed: {', '.join(MECHANISMS)}")
+    if burst_lengths is None:
+        burst_lengths = [config.burst_length] if config.mechanism == "burst" else None
+    if "burst" in mechanisms and burst_lengths is None:
+        raise ConfigError(f"mechanism=burst: the run trained under {config.mechanism}; give burst_length=, e.g. 1,5,20")
+    for length in burst_lengths or []:
+        check_burst_length("burst", length)
+    settings = []
+    for mechanism in mechanisms:
+        lengths = burst_lengths if mechanism == "burst" else [None]
+        for eta, sigma, length in itertools.product(etas, sigmas, lengths):
+            settings.append(TestSetting(mechanism, eta, sigma, length))
+    return settings
+
+
+def check_test_setting(test: TestSetting) -> None:
+    """ConfigError naming the field of ``test`` that is not allowed."""
+    if test.mechanism not in MECHANISMS:
+        raise ConfigError(f"mechanism={test.mechanism!r} is unknown; allowed: {', '.join(MECHANISMS)}")
+    check_corruption([] if test.eta is None else [test.eta], [] if test.sigma is None else [test.sigma])
+    if test.mechanism == "burst":
+        if test.burst_length is None:
+            raise ConfigError(f"{test}: mechanism=burst needs a burst length")
+        check_burst_length("burst", test.burst_length)
+    elif test.burst_length is not None:
+        raise ConfigError(f"{test}: burst_length={test.burst_length:g} belongs to mechanism=burst")
+
+
+def setting_columns(settings: Sequence[TestSetting], own_eta=None, own_sigma=None):
+    """(η, σ, L) [len(settings)] float32 for vmapping ``settings`` of one mechanism: None
+    takes the run's own η or σ, and L is 1 (unread) where the mechanism is not ``burst``."""
+
+    def column(values, own):
+        return jnp.stack([own if v is None else jnp.float32(v) for v in values])
+
+    etas = column([t.eta for t in settings], own_eta)
+    sigmas = column([t.sigma for t in settings], own_sigma)
+    return etas, sigmas, jnp.asarray([t.burst_length or 1.0 for t in settings], jnp.float32)
+
+
 class ProtocolResult(NamedTuple):
     state: TrainState  # the final training state
     metrics: dict[str, jax.Array]  # the trainer's metrics, each [num_updates] (no eval_return)
@@ -122,6 +188,9 @@ class ProtocolResult(NamedTuple):
     # asked): the states training visits, where a learned model's imputation is scored on
     # what it trained on (with the mean action an agent may visit states it never saw).
     sampled_episodes: EpisodeMetrics | None = None
+    # The same parameters executed under each of the protocol's test settings, in their
+    # order, [num_episodes] each (empty unless asked)
+    tests: tuple[EpisodeMetrics, ...] = ()
 
 
 def _keep_better(best: Snapshot, candidate: Snapshot) -> Snapshot:
@@ -172,6 +241,7 @@ def make_protocol(
     num_episodes: int = 10,
     progress_fn: Callable[[dict[str, Any]], None] | None = None,
     sampled_episodes: int = 0,
+    test_settings: Sequence[TestSetting] = (),
 ) -> Protocol:
     """``Protocol.run(key, eta=None, sigma=None) -> ProtocolResult``, one jitted program.
 
@@ -183,7 +253,8 @@ def make_protocol(
     for ``num_episodes`` deterministic episodes under the training setting (and, with
     ``sampled_episodes`` > 0, for that many more with sampled actions, from their own key;
     as many as ``num_episodes`` run as one episode loop vmapped over the mode, a smaller
-    program with the same episodes).
+    program with the same episodes), and under each of ``test_settings`` (``tests``, the
+    settings of one mechanism vmapped, all from one key: common random numbers).
 
     The evaluation is unconditional rather than a ``lax.cond`` inside the update: under
     ``vmap`` (seeds, settings) a cond on the batched update counter becomes a select that
@@ -198,6 +269,8 @@ def make_protocol(
         raise ConfigError(f"episodes={num_episodes!r}: must be a positive integer")
     if not isinstance(sampled_episodes, int) or isinstance(sampled_episodes, bool) or sampled_episodes < 0:
         raise ConfigError(f"sampled_episodes={sampled_episodes!r}: must be an integer >= 0 (0: none)")
+    for test in test_settings:
+        check_test_setting(test)
     trainer = make_trainer(dataclasses.replace(config, eval_every=0), progress_fn)
     env, agent = trainer.env, trainer.agent
     every = config.eval_every
@@ -260,7 +333,22 @@ def make_protocol(
             episodes = run_best(k_execute, num_episodes, config.episode_length)
             if sampled_episodes:
                 sampled = run_best(k_sampled, sampled_episodes, config.episode_length, deterministic=False)
-        return ProtocolResult(carry.state, metrics, scores, updates, best, episodes, sampled)
+        tests = execute_tests(best, carry.state.setting, jax.random.fold_in(key, 4))
+        return ProtocolResult(carry.state, metrics, scores, updates, best, episodes, sampled, tests)
+
+    def execute_tests(best: Snapshot, setting: Corruption, key) -> tuple[EpisodeMetrics, ...]:
+        done: dict[int, EpisodeMetrics] = {}
+        for mechanism in dict.fromkeys(t.mechanism for t in test_settings):
+            indices = [i for i, t in enumerate(test_settings) if t.mechanism == mechanism]
+
+            def one(eta, sigma, length, mechanism=mechanism):
+                test = with_setting(setting, eta, sigma, mechanism, length if mechanism == "burst" else None)
+                return execute(env, agent, best.params, best.norm, test, key, num_episodes, config.episode_length)
+
+            columns = setting_columns([test_settings[i] for i in indices], setting.eta, setting.sigma)
+            group = jax.vmap(one)(*columns)
+            done.update({i: jax.tree.map(lambda x, j=j: x[j], group) for j, i in enumerate(indices)})
+        return tuple(done[i] for i in range(len(test_settings)))
 
     def protocol_fn(key: jax.Array, eta: jax.Array, sigma: jax.Array) -> ProtocolResult:
         # jit_one_signature hands over the key as uint32[2] and η, σ as float32
@@ -388,45 +476,6 @@ def summarize(episodes: EpisodeMetrics) -> dict[str, float]:
     }
 
 
-class TestSetting(NamedTuple):
-    """One corruption a saved policy is executed under."""
-
-    mechanism: str
-    eta: float
-    sigma: float
-    burst_length: float | None  # L for ``burst``; None for the other mechanisms
-
-
-def test_settings(
-    config: Config,
-    etas: Sequence[float] | None = None,
-    sigmas: Sequence[float] | None = None,
-    mechanisms: Sequence[str] | None = None,
-    burst_lengths: Sequence[float] | None = None,
-) -> list[TestSetting]:
-    """mechanisms × η × σ (× L for ``burst``), each defaulting to the run's own; ConfigError
-    naming the key on a value that is not allowed, or on ``burst`` without a burst length."""
-    etas = [config.eta] if etas is None else list(etas)
-    sigmas = [config.sigma] if sigmas is None else list(sigmas)
-    mechanisms = [config.mechanism] if mechanisms is None else list(mechanisms)
-    check_corruption(etas, sigmas)
-    for mechanism in mechanisms:
-        if mechanism not in MECHANISMS:
-            raise ConfigError(f"mechanism={mechanism!r} is unknown; allowed: {', '.join(MECHANISMS)}")
-    if burst_lengths is None:
-        burst_lengths = [config.burst_length] if config.mechanism == "burst" else None
-    if "burst" in mechanisms and burst_lengths is None:
-        raise ConfigError(f"mechanism=burst: the run trained under {config.mechanism}; give burst_length=, e.g. 1,5,20")
-    for length in burst_lengths or []:
-        check_burst_length("burst", length)
-    settings = []
-    for mechanism in mechanisms:
-        lengths = burst_lengths if mechanism == "burst" else [None]
-        for eta, sigma, length in itertools.product(etas, sigmas, lengths):
-            settings.append(TestSetting(mechanism, eta, sigma, length))
-    return settings
-
-
 def evaluate_run(
     run_dir: str,
     which: str = "best",
@@ -440,7 +489,7 @@ def evaluate_run(
     mechanisms: Sequence[str] | None = None,
     burst_lengths: Sequence[float] | None = None,
 ) -> list[dict[str, Any]]:
-    """Executes a saved run's policy under every test setting (``test_settings``: mechanisms ×
+    """Executes a saved run's policy under every test setting (``settings_grid``: mechanisms ×
     η × σ, × L for ``burst``; default: the run's own).
 
     The settings of one mechanism run in one compiled program, all with the same key (common
@@ -456,7 +505,7 @@ def evaluate_run(
 
     run = load_run(run_dir, which, seed_index)
     config = run.config
-    grid = test_settings(config, etas, sigmas, mechanisms, burst_lengths)
+    grid = settings_grid(config, etas, sigmas, mechanisms, burst_lengths)
     env = env_from_config(config)
     key = jax.random.PRNGKey(seed)
     deterministic = actions == "mean"
@@ -470,9 +519,7 @@ def evaluate_run(
                 env, run.agent, run.params, run.norm, setting, key, num_episodes, config.episode_length, deterministic
             )
 
-        etas_, sigmas_ = (jnp.asarray([getattr(g, f) for g in group], jnp.float32) for f in ("eta", "sigma"))
-        lengths = jnp.asarray([g.burst_length or 1.0 for g in group], jnp.float32)  # unread unless burst
-        episodes = jax.jit(jax.vmap(one))(etas_, sigmas_, lengths)
+        episodes = jax.jit(jax.vmap(one))(*setting_columns(group))
         for i, g in enumerate(group):
             episodes_of[g] = jax.tree.map(lambda x, i=i: x[i], episodes)
     rows = []

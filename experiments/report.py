@@ -19,6 +19,8 @@ Writes into DIR:
                   paper's threshold, for bi, ei, ppo, next to the paper's Table 1
   claims.csv      the paper's pairwise claims per task (task, claim, metric, difference,
                   ci_low, ci_high, verdict): ``report.orderings``
+  tests.csv, mismatch_claims.csv, mismatch_<task>.png  with ``sweep --test``: the best
+                  parameters under other corruptions (``experiments.mismatch``)
   report.md       setup, the tables above and the paper's orderings checked task by task
   table.txt       the short table printed at the end of a sweep
 
@@ -37,7 +39,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from experiments import stats
+from experiments import mismatch, stats
 
 FIGURE_METHODS = ("fa", "bmi", "ei", "dr", "adr", "bi")
 TABLE_METHODS = ("bi", "ei", "ppo")
@@ -362,11 +364,15 @@ def write_all(out: str) -> None:
             and episode_figure(npz, task, bi["trace_setting"], os.path.join(out, f"episode_{task}.png"))
         ):
             figures.append(f"episode_{task}.png")
+    mismatch_figures, mismatch_lines = mismatch.write_all(
+        out, [t for p in programs for t in p.get("tests", [])], write_csv
+    )
+    figures += mismatch_figures
     table = table1(rows, curves, train_curves)
     order = orderings(rows)
     claim_columns = ("task", "claim", "metric", "difference", "ci_low", "ci_high", "verdict")
     write_csv(os.path.join(out, "claims.csv"), [{k: o[k] for k in claim_columns} for o in order])
-    lines = _report_lines(summary, programs, rows, table, order, execution, figures)
+    lines = _report_lines(summary, programs, rows, table, order, execution, figures) + mismatch_lines
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     with open(os.path.join(out, "table1.md"), "w") as f:

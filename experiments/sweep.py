@@ -168,10 +168,13 @@ def settings_for(method: str, etas: list[float], sigmas: list[float], clean: boo
     return grid
 
 
-def program_overrides(layout: str, task: str, method: str, steps: int | None, extra: dict) -> dict:
-    """A program's config overrides: the layout, its task's changes, then ``--steps`` and ``--set``."""
+def program_overrides(
+    layout: str, task: str, method: str, steps: int | None, extra: dict, mechanism: str = "mar"
+) -> dict:
+    """A program's config overrides: the layout, its task's changes, the training mechanism
+    (the paper's MAR unless told), then ``--steps`` and ``--set``."""
     overrides = {**LAYOUTS[layout], **TASK_OVERRIDES.get(layout, {}).get(task, {})}
-    overrides.update(env=task, method=method, mechanism="mar")
+    overrides.update(env=task, method=method, mechanism=mechanism)
     if steps is not None:
         overrides["total_steps"] = steps
     return {**overrides, **extra}
@@ -202,6 +205,7 @@ def run_program(
     timing_turn=None,
     trained: Callable[[], None] = lambda: None,
     sampled_episodes: int = 0,
+    test_settings: tuple = (),
 ) -> bool:
     """Trains and evaluates one (task, method) grid, one chunk of ``eval_every`` updates at a
     time (``experiments.resumable``); ``turn()`` wraps the device work, ``timing_turn()``
@@ -212,8 +216,9 @@ def run_program(
     the first. With ``state_dir`` the grid's state is saved after every chunk and resumed
     from; past ``deadline`` (a ``time.time()``) no chunk is started. With ``sampled_episodes``
     the best parameters are also executed that many episodes with sampled actions, and each
-    row gains their summary as ``sampled_*`` columns. Returns False if it paused before the
-    end."""
+    row gains their summary as ``sampled_*`` columns. With ``test_settings``
+    (``evaluate.TestSetting``s) they are also executed under each, one ``tests`` row per run
+    and setting. Returns False if it paused before the end."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -223,11 +228,13 @@ def run_program(
     from experiments import resumable
 
     config = make_config(overrides)
-    protocol = make_protocol(config, num_episodes, sampled_episodes=sampled_episodes)
+    protocol = make_protocol(config, num_episodes, sampled_episodes=sampled_episodes, test_settings=test_settings)
     grid, (keys, etas, sigmas) = grid_inputs(config.seed, settings, num_seeds)
     identity = dict(name=name, overrides=overrides, settings=settings, num_seeds=num_seeds, num_episodes=num_episodes)
     if sampled_episodes:  # only then, so that states saved before the option still resume
         identity["sampled_episodes"] = sampled_episodes
+    if test_settings:  # the same
+        identity["tests"] = [list(t) for t in test_settings]
     outcome = resumable.run_grid(
         protocol,
         keys,
@@ -246,7 +253,7 @@ def run_program(
     steps_per_run = config.num_updates * config.steps_per_update
     print(f"[{name}] trained and evaluated in {run_s:.1f} s", flush=True)
 
-    rows, curves, train_curves = [], [], []
+    rows, curves, train_curves, tests = [], [], [], []
     train_returns, episodes_ended = (np.asarray(result.metrics[k]) for k in ("episode_return", "episodes"))
     for i, (eta, sigma, seed) in enumerate(grid):
         episodes = jax.tree.map(lambda x, i=i: x[i], result.episodes)
@@ -265,6 +272,15 @@ def run_program(
         if not row["finite"]:
             print(f"[{name}] WARNING: η={eta:g} σ={sigma:g} seed {seed}: a non-finite result ({row})", flush=True)
         rows.append(row)
+        for test, episodes in zip(test_settings, result.tests, strict=True):
+            tests.append(
+                dict(task=config.env, method=config.method, eta=eta, sigma=sigma, seed=seed)
+                | dict(train_mechanism=config.mechanism, test_mechanism=test.mechanism)
+                | dict(test_eta=eta if test.eta is None else test.eta)
+                | dict(test_sigma=sigma if test.sigma is None else test.sigma)
+                | dict(test_burst_length=test.burst_length)
+                | summarize(jax.tree.map(lambda x, i=i: x[i], episodes))
+            )
         for update, reward in zip(result.eval_updates[i], result.eval_returns[i], strict=True):
             curves.append(
                 dict(task=config.env, method=config.method, eta=eta, sigma=sigma, seed=seed)
@@ -292,6 +308,7 @@ def run_program(
         rows=rows,
         curves=curves,
         train_curves=train_curves,
+        tests=tests,
     )
     save(out, None)
 
@@ -354,6 +371,8 @@ RESULT_FILES = ("{}.json", "{}_episode.npz")  # what a finished program leaves i
 def worker(args: argparse.Namespace) -> None:
     import numpy as np
 
+    from bippo_jax.evaluate import TestSetting
+
     spec = json.loads(args.spec)
     name = spec["name"]
 
@@ -389,6 +408,7 @@ def worker(args: argparse.Namespace) -> None:
             timing_turn=timing_turn,
             trained=trained,
             sampled_episodes=spec.get("sampled_episodes", 0),
+            test_settings=tuple(TestSetting(*t) for t in spec.get("tests", [])),
         )
     finally:  # a worker that failed must not keep the others' timings waiting
         trained()
@@ -450,6 +470,20 @@ def main(argv: list[str] | None = None) -> None:
         default=0,
         help="also execute the best parameters this many episodes with sampled actions (sampled_* columns, "
         "figB1_sampled_<task>.png): imputation on the states training visits (default 0: none)",
+    )
+    parser.add_argument(
+        "--mechanism",
+        default="mar",
+        help="the training mechanism: mar (the paper's, default), mcar, burst (with --set burst_length=L) or dead",
+    )
+    parser.add_argument(
+        "--test",
+        action="append",
+        default=[],
+        metavar="MECHANISM:ETAS[:LENGTHS]",
+        help="also execute the best parameters under these settings (each run's own σ), e.g. "
+        "--test burst:0.3:1,5,20,100 --test dead:0.1,0.3 (mechanism × η × burst lengths); rows in tests.csv, "
+        "figure mismatch_<task>.png",
     )
     parser.add_argument("--no-clean", action="store_true", help="skip the clean setting (Table 1)")
     parser.add_argument("--layout", choices=sorted(LAYOUTS), default="paper")
@@ -565,9 +599,13 @@ def plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[dict
             parser.error(f"--only {args.only!r}: {unknown or 'empty'} not in the grid's programs {', '.join(names)}")
         pairs = [pair for pair, name in zip(pairs, names, strict=True) if name in only]
     extra = parse_overrides(args.set)
+    try:
+        tests = parse_tests(args.test)
+    except ConfigError as e:
+        parser.error(f"--test: {e}")
     specs = []
     for task, method in pairs:
-        overrides = program_overrides(args.layout, task, method, args.steps, extra)
+        overrides = program_overrides(args.layout, task, method, args.steps, extra, args.mechanism)
         settings = settings_for(method, etas, sigmas, clean=not args.no_clean)
         try:
             for eta, sigma in settings:
@@ -583,8 +621,32 @@ def plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[dict
                 num_episodes=args.episodes,
             )
             | ({"sampled_episodes": args.sampled_episodes} if args.sampled_episodes else {})
+            | ({"tests": [list(t) for t in tests]} if tests else {})
         )
     return specs
+
+
+def parse_tests(specs: list[str]) -> list:
+    """``--test MECHANISM:ETAS[:LENGTHS]`` → ``evaluate.TestSetting``s (σ: each run's own),
+    checked; ConfigError naming the bad part."""
+    from bippo_jax.config import ConfigError
+    from bippo_jax.evaluate import TestSetting, check_test_setting
+
+    tests = []
+    for spec in specs:
+        parts = spec.split(":")
+        if len(parts) not in (2, 3) or not parts[1]:
+            raise ConfigError(f"{spec!r}: expected MECHANISM:ETAS or burst:ETAS:LENGTHS, e.g. burst:0.3:1,5,20")
+        try:
+            etas = parse_list(parts[1])
+            lengths = parse_list(parts[2]) if len(parts) == 3 else [None]
+        except ValueError:
+            raise ConfigError(f"{spec!r}: η and burst lengths must be comma-separated numbers") from None
+        for eta, length in itertools.product(etas, lengths):
+            test = TestSetting(parts[0], eta, None, length)
+            check_test_setting(test)
+            tests.append(test)
+    return tests
 
 
 def write_summary(args: argparse.Namespace, specs: list[dict], status: dict, wall_s: float) -> None:

@@ -17,13 +17,19 @@ import pytest
 
 from bippo_jax.belief import Belief
 from bippo_jax.config import ConfigError, make_config
-from bippo_jax.evaluate import Snapshot, _keep_better, execute, make_protocol
+from bippo_jax.evaluate import Snapshot, TestSetting, _keep_better, execute, make_protocol, with_setting
 from bippo_jax.rollout import accumulate_alive, belief_calibration, env_step, reset, run_episodes
 from bippo_jax.train import make_train, make_trainer
 
 ETAS, SIGMAS = (0.0, 0.5), (0.0, 1.0)
 NUM_EPISODES = 3
 NUM_SAMPLED = NUM_EPISODES  # the protocol's episodes with sampled actions: as many, as the sweep runs
+TESTS = (  # executed after training, besides the training setting (which is MAR)
+    TestSetting("mcar", None, None, None),  # the run's own η and σ
+    TestSetting("burst", None, None, 1.0),
+    TestSetting("dead", 0.3, 0.0, None),
+    TestSetting("burst", 0.3, 0.0, 20.0),
+)
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +55,7 @@ def config():
 
 @pytest.fixture(scope="module")
 def protocol(config):
-    return make_protocol(config, NUM_EPISODES, sampled_episodes=NUM_SAMPLED)
+    return make_protocol(config, NUM_EPISODES, sampled_episodes=NUM_SAMPLED, test_settings=TESTS)
 
 
 @pytest.fixture(scope="module")
@@ -129,6 +135,31 @@ def test_the_executed_episodes_are_those_of_the_kept_parameters(protocol, config
     )
     for name in again._fields:
         np.testing.assert_allclose(getattr(out.episodes, name)[i], np.asarray(getattr(again, name)), rtol=1e-5)
+
+
+def test_the_test_settings_execute_the_kept_parameters_under_other_mechanisms(protocol, config, result):
+    keys, out = result
+    assert len(out.tests) == len(TESTS)
+    i = 1  # the corrupted run (η = 0.5, σ = 1)
+    mcar, burst_1, dead, burst_20 = (jax.tree.map(lambda x, i=i: x[i], t) for t in out.tests)
+    for name in mcar._fields:  # one key for all settings: burst with L = 1 draws MCAR's masks
+        np.testing.assert_allclose(getattr(burst_1, name), getattr(mcar, name), rtol=1e-6, err_msg=name)
+    assert not np.allclose(dead.imputation_mse, burst_20.imputation_mse)
+    best = jax.tree.map(lambda x: jnp.asarray(x[i]), out.best)
+    setting = jax.tree.map(lambda x: jnp.asarray(x[i]), out.state.setting)
+    for got, test in ((dead, TESTS[2]), (burst_20, TESTS[3]), (mcar, TESTS[0])):
+        again = execute(
+            protocol.env,
+            protocol.agent,
+            best.params,
+            best.norm,
+            with_setting(setting, test.eta, test.sigma, test.mechanism, test.burst_length),
+            jax.random.fold_in(keys[i], 4),
+            NUM_EPISODES,
+            config.episode_length,
+        )
+        for name in again._fields:
+            np.testing.assert_allclose(getattr(got, name), np.asarray(getattr(again, name)), rtol=1e-5, err_msg=name)
 
 
 def test_the_sampled_episodes_execute_the_kept_parameters_with_sampled_actions(protocol, config, result):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 
 import numpy as np
 import pytest
@@ -128,7 +129,7 @@ def test_sweep_only_picks_programs_of_the_grid():
     parser = argparse.ArgumentParser()
     grid = dict(
         tasks="ant,halfcheetah", methods="bmi,bi", etas="0,0.3", sigmas="1", seeds=1, episodes=1,
-        sampled_episodes=0, no_clean=False, layout="tiny", steps=None, set=[],
+        sampled_episodes=0, no_clean=False, layout="tiny", steps=None, set=[], mechanism="mar", test=[],
     )  # fmt: skip
     specs = sweep.plan(parser, argparse.Namespace(**grid, only="ant_bmi,halfcheetah_bi"))
     assert [s["name"] for s in specs] == ["ant_bmi", "halfcheetah_bi"]
@@ -389,3 +390,71 @@ def test_clean_curve_figure_draws_table1_methods_and_skips_a_task_without_them(t
     assert report.clean_curve_figure(curves, "swimmer", str(tmp_path / "clean.png"))
     assert (tmp_path / "clean.png").stat().st_size > 0
     assert not report.clean_curve_figure(curves, "hopper", str(tmp_path / "none.png"))
+
+
+def _test_row(method, seed, mechanism, eta, length, reward, mse):
+    return (
+        dict(task="hopper", method=method, eta=0.3, sigma=1.0, seed=seed, train_mechanism="mcar")
+        | dict(test_mechanism=mechanism, test_eta=eta, test_sigma=1.0, test_burst_length=length)
+        | dict(reward_mean=reward, imputation_mse_mean=mse)
+    )
+
+
+def test_mismatch_claims_compare_bi_per_test_setting_and_its_drop_with_burst_length(tmp_path):
+    import csv
+
+    from experiments import mismatch, report
+
+    # bi: 100, 90 at L = 1, 100 (a drop of 10 each seed); fa: 100, 40 (a drop of 60): fa falls 50 more
+    rewards = {("bi", 1.0): 100.0, ("bi", 100.0): 90.0, ("fa", 1.0): 100.0, ("fa", 100.0): 40.0}
+    tests = [
+        _test_row(m, seed, "burst", 0.3, length, reward + seed, 0.1 if m == "bi" else 0.4)
+        for (m, length), reward in rewards.items()
+        for seed in (0, 1)
+    ]
+    tests += [_test_row(m, seed, "dead", 0.1, None, 50.0 + seed, 0.2) for m in ("bi", "fa") for seed in (0, 1)]
+    found = {(c["claim"], c["test_mechanism"], c["test_burst_length"], c["metric"]): c for c in mismatch.claims(tests)}
+    drop = found[("bi degrades less than fa", "burst", 100.0, "reward drop L=1 to L=100")]
+    assert (drop["difference"], drop["ci_low"], drop["ci_high"], drop["verdict"]) == (50.0, 50.0, 50.0, "holds")
+    long = found[("bi > fa", "burst", 100.0, "reward")]
+    assert long["difference"] == 50.0 and long["verdict"] == "holds"
+    assert found[("bi > fa", "burst", 1.0, "reward")]["verdict"] == "undecided"  # equal: the interval is [0, 0]
+    assert found[("bi < fa", "burst", 1.0, "imputation_mse")]["verdict"] == "holds"
+    assert found[("bi > fa", "dead", None, "reward")]["difference"] == 0.0
+    # through the report: the CSVs and the figure
+    _write_program(tmp_path, "hopper", "bi", [_row("hopper", "bi", 0.3, 1.0, 0, 30.0)])
+    program = json.loads((tmp_path / "hopper_bi.json").read_text())
+    (tmp_path / "hopper_bi.json").write_text(json.dumps(program | {"tests": tests}))
+    report.write_all(str(tmp_path))
+    assert (tmp_path / "mismatch_hopper.png").stat().st_size > 0
+    with open(tmp_path / "mismatch_claims.csv") as f:
+        assert any(r["claim"] == "bi degrades less than fa" and r["verdict"] == "holds" for r in csv.DictReader(f))
+    with open(tmp_path / "tests.csv") as f:
+        assert len(list(csv.DictReader(f))) == len(tests)
+
+
+def test_sweep_parses_test_settings_and_refuses_bad_ones_by_name():
+    from bippo_jax.config import ConfigError
+    from bippo_jax.evaluate import TestSetting
+    from experiments import sweep
+
+    tests = sweep.parse_tests(["burst:0.3:1,20", "dead:0.1,0.3"])
+    assert tests == [
+        TestSetting("burst", 0.3, None, 1.0),
+        TestSetting("burst", 0.3, None, 20.0),
+        TestSetting("dead", 0.1, None, None),
+        TestSetting("dead", 0.3, None, None),
+    ]
+    for bad, message in (
+        ("burst:0.3", "needs a burst length"),
+        ("dead:0.3:5", "belongs to mechanism=burst"),
+        ("mnar:0.3", "unknown"),
+        ("burst:1.2:5", "must lie in [0, 1)"),
+        ("burst:0.3:0.5", "burst_length=0.5"),
+        ("burst", "expected MECHANISM:ETAS"),
+        ("dead:x", "comma-separated numbers"),
+    ):
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            sweep.parse_tests([bad])
+    with pytest.raises(SystemExit):
+        sweep.main(["--test", "dead:0.3:5", "--out", "/nonexistent/never-created"])
