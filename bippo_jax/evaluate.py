@@ -30,6 +30,7 @@ import dataclasses
 import functools
 import itertools
 import json
+import math
 import os
 import statistics
 import sys
@@ -165,16 +166,38 @@ def check_test_setting(test: TestSetting) -> None:
         raise ConfigError(f"{test}: burst_length={test.burst_length:g} belongs to mechanism=burst")
 
 
-def setting_columns(settings: Sequence[TestSetting], own_eta=None, own_sigma=None):
-    """(η, σ, L) [len(settings)] float32 for vmapping ``settings`` of one mechanism: None
-    takes the run's own η or σ, and L is 1 (unread) where the mechanism is not ``burst``."""
+def as_burst(test: TestSetting) -> tuple[str, float]:
+    """(the mechanism that draws ``test``'s masks, L): ``mcar`` is ``burst`` with L = 1 and
+    ``dead`` is ``burst`` with L = ∞, each draw for draw (P(w = 0) = (1 − 1/L)·[w_{t−1} = 0]
+    + η/L is then exactly η, or exactly the previous mask), so one compiled episode loop
+    executes all three; ``mar`` stays itself (L unread)."""
+    if test.mechanism == "mcar":
+        return "burst", 1.0
+    if test.mechanism == "dead":
+        return "burst", math.inf
+    if test.mechanism == "burst":
+        return "burst", test.burst_length
+    return test.mechanism, 1.0
+
+
+def run_grouped(settings: Sequence[TestSetting], run_group, own_eta=None, own_sigma=None) -> list:
+    """``run_group(mechanism, η [G], σ [G], L [G])`` once per mechanism that draws the masks
+    (``as_burst``), over that group's settings; returns each setting's slice, in order. None
+    takes the run's own η or σ."""
 
     def column(values, own):
         return jnp.stack([own if v is None else jnp.float32(v) for v in values])
 
-    etas = column([t.eta for t in settings], own_eta)
-    sigmas = column([t.sigma for t in settings], own_sigma)
-    return etas, sigmas, jnp.asarray([t.burst_length or 1.0 for t in settings], jnp.float32)
+    forms = [as_burst(t) for t in settings]
+    out: dict[int, Any] = {}
+    for mechanism in dict.fromkeys(m for m, _ in forms):
+        indices = [i for i, (m, _) in enumerate(forms) if m == mechanism]
+        etas = column([settings[i].eta for i in indices], own_eta)
+        sigmas = column([settings[i].sigma for i in indices], own_sigma)
+        lengths = jnp.asarray([forms[i][1] for i in indices], jnp.float32)
+        group = run_group(mechanism, etas, sigmas, lengths)
+        out.update({i: jax.tree.map(lambda x, j=j: x[j], group) for j, i in enumerate(indices)})
+    return [out[i] for i in range(len(settings))]
 
 
 class ProtocolResult(NamedTuple):
@@ -253,8 +276,9 @@ def make_protocol(
     for ``num_episodes`` deterministic episodes under the training setting (and, with
     ``sampled_episodes`` > 0, for that many more with sampled actions, from their own key;
     as many as ``num_episodes`` run as one episode loop vmapped over the mode, a smaller
-    program with the same episodes), and under each of ``test_settings`` (``tests``, the
-    settings of one mechanism vmapped, all from one key: common random numbers).
+    program with the same episodes), and under each of ``test_settings`` (``tests``: one
+    vmapped episode loop per mechanism, ``mcar``, ``burst`` and ``dead`` sharing one
+    (``as_burst``); all from one key: common random numbers).
 
     The evaluation is unconditional rather than a ``lax.cond`` inside the update: under
     ``vmap`` (seeds, settings) a cond on the batched update counter becomes a select that
@@ -337,18 +361,14 @@ def make_protocol(
         return ProtocolResult(carry.state, metrics, scores, updates, best, episodes, sampled, tests)
 
     def execute_tests(best: Snapshot, setting: Corruption, key) -> tuple[EpisodeMetrics, ...]:
-        done: dict[int, EpisodeMetrics] = {}
-        for mechanism in dict.fromkeys(t.mechanism for t in test_settings):
-            indices = [i for i, t in enumerate(test_settings) if t.mechanism == mechanism]
-
-            def one(eta, sigma, length, mechanism=mechanism):
-                test = with_setting(setting, eta, sigma, mechanism, length if mechanism == "burst" else None)
+        def run_group(mechanism, etas, sigmas, lengths):
+            def one(eta, sigma, length):
+                test = with_setting(setting, eta, sigma, mechanism, length)
                 return execute(env, agent, best.params, best.norm, test, key, num_episodes, config.episode_length)
 
-            columns = setting_columns([test_settings[i] for i in indices], setting.eta, setting.sigma)
-            group = jax.vmap(one)(*columns)
-            done.update({i: jax.tree.map(lambda x, j=j: x[j], group) for j, i in enumerate(indices)})
-        return tuple(done[i] for i in range(len(test_settings)))
+            return jax.vmap(one)(etas, sigmas, lengths)
+
+        return tuple(run_grouped(test_settings, run_group, setting.eta, setting.sigma))
 
     def protocol_fn(key: jax.Array, eta: jax.Array, sigma: jax.Array) -> ProtocolResult:
         # jit_one_signature hands over the key as uint32[2] and η, σ as float32
@@ -492,11 +512,12 @@ def evaluate_run(
     """Executes a saved run's policy under every test setting (``settings_grid``: mechanisms ×
     η × σ, × L for ``burst``; default: the run's own).
 
-    The settings of one mechanism run in one compiled program, all with the same key (common
-    random numbers: the same initial states; the masks and noise differ only through the
-    setting). ``actions``: ``mean`` (the policy mean, the protocol's default) or ``sampled``
-    (as in training; see ``execute``). Returns one row per setting: the ``summarize``
-    fields, and ``episode_s``/``model_s`` if ``timing`` (always timed with the mean action).
+    The settings run in one compiled program per mechanism (``mcar``, ``burst`` and ``dead``
+    share one: ``as_burst``), all with the same key (common random numbers: the same initial
+    states; the masks and noise differ only through the setting). ``actions``: ``mean`` (the
+    policy mean, the protocol's default) or ``sampled`` (as in training; see ``execute``).
+    Returns one row per setting: the ``summarize`` fields, and ``episode_s``/``model_s`` if
+    ``timing`` (always timed with the mean action).
     """
     if actions not in ACTIONS:
         raise ConfigError(f"actions={actions!r}: allowed: {', '.join(ACTIONS)}")
@@ -509,19 +530,17 @@ def evaluate_run(
     env = env_from_config(config)
     key = jax.random.PRNGKey(seed)
     deterministic = actions == "mean"
-    episodes_of: dict[TestSetting, EpisodeMetrics] = {}
-    for mechanism in dict.fromkeys(g.mechanism for g in grid):
-        group = [g for g in grid if g.mechanism == mechanism]
 
-        def one(eta, sigma, length, mechanism=mechanism):
-            setting = with_setting(run.setting, eta, sigma, mechanism, length if mechanism == "burst" else None)
+    def run_group(mechanism, etas, sigmas, lengths):
+        def one(eta, sigma, length):
+            setting = with_setting(run.setting, eta, sigma, mechanism, length)
             return execute(
                 env, run.agent, run.params, run.norm, setting, key, num_episodes, config.episode_length, deterministic
             )
 
-        episodes = jax.jit(jax.vmap(one))(*setting_columns(group))
-        for i, g in enumerate(group):
-            episodes_of[g] = jax.tree.map(lambda x, i=i: x[i], episodes)
+        return jax.jit(jax.vmap(one))(etas, sigmas, lengths)
+
+    episodes_of = dict(zip(grid, run_grouped(grid, run_group), strict=True))
     rows = []
     for g in grid:
         row = {"env": config.env, "method": config.method, "mechanism": g.mechanism}

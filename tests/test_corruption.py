@@ -134,6 +134,12 @@ def test_burst_with_L_one_draws_the_very_masks_of_mcar():
     np.testing.assert_array_equal(simulate_chain("burst", 0.3, 1.0, steps=300), simulate_chain("mcar", 0.3, None, 300))
 
 
+def test_dead_is_burst_with_an_infinite_length_draw_for_draw():
+    # the protocol and evaluate execute mcar, burst and dead as one program on this identity
+    dead = simulate_chain("dead", 0.3, None, steps=200, episode_length=50)
+    np.testing.assert_array_equal(simulate_chain("burst", 0.3, np.inf, steps=200, episode_length=50), dead)
+
+
 def test_mcar_failures_last_one_over_one_minus_eta():
     # the reference that burst's L = 1 reproduces (and that its run length formula generalizes)
     runs = failure_runs(~simulate_chain("mcar", 0.3, None, steps=2000))
