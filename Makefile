@@ -32,7 +32,7 @@ $(BIN)/.installed: pyproject.toml constraints.txt
 install: $(BIN)/.installed
 
 train: $(BIN)/.installed
-	$(BIN)/python -m bippo_jax.train preset=cpu $(ARGS)
+	$(BIN)/python -m bippo_jax.train $(if $(findstring preset=,$(ARGS)),,preset=cpu) $(ARGS)
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check .

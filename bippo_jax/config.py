@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from typing import Any
+
+from bippo_jax import domains
+from bippo_jax.domains import Domain
 
 ENV_NAMES = (
     "ant",
@@ -522,36 +524,117 @@ def resume_config(saved: dict[str, Any], overrides: dict[str, Any]) -> Config:
 
 
 def parse_overrides(args: list[str]) -> dict[str, str]:
-    """Parses ``key=value`` command-line words into a dict (later words win)."""
+    """Parses ``key=value`` command-line words into a dict; ConfigError on a word that is not
+    ``key=value``, an empty value, or a key given twice (no silent "the last one wins")."""
     out: dict[str, str] = {}
     for word in args:
         key, sep, value = word.partition("=")
+        key, value = key.strip(), value.strip()
         if not sep or not key:
             raise ConfigError(f"argument {word!r} is not of the form key=value")
-        out[key.strip()] = value.strip()
+        if not value:
+            raise ConfigError(f"{key}= has no value; give one (e.g. {key}=<value>) or leave the key out")
+        if key in out:
+            raise ConfigError(f"{key} given twice ({key}={out[key]} and {key}={value}); give it once")
+        out[key] = value
     return out
 
 
-def _choice(key: str, value: Any, allowed: tuple[str, ...]) -> None:
-    if value not in allowed:
-        raise ConfigError(f"{key}={value!r} is unknown; allowed: {', '.join(allowed)}")
+def _domains() -> dict[str, Domain]:
+    """Every Config field's domain (``bippo_jax.domains``): what ``validate`` checks first."""
+    d = domains
+    return {
+        "env": d.choice(ENV_NAMES),
+        "backend": d.choice(BACKENDS),
+        "episode_length": d.positive_int(),
+        "action_repeat": d.positive_int(),
+        "kinematic_reset": d.BOOL,
+        "mechanism": d.choice(MECHANISMS),
+        "eta": Domain("float", low=0.0, high=1.0, open_high=True, noun="the missing ratio"),
+        "sigma": Domain("float", low=0.0, noun="the noise factor"),
+        "burst_length": Domain("float", low=1.0, note="1 = a fresh mask every step"),
+        "method": d.choice(METHOD_NAMES),
+        "belief_features": d.choice(BELIEF_FEATURES),
+        "predict_covariance": d.choice(PREDICT_COVARIANCE),
+        "kalman_update": d.choice(KALMAN_UPDATE),
+        "min_std": Domain("float", low=0.0, open_low=True),
+        "num_imputations": d.positive_int(),
+        "lstm_size": d.positive_int(),
+        "hidden_size": d.positive_int(),
+        "share_first_layer": d.BOOL,
+        "init_log_std": Domain("float"),
+        "policy": d.choice(POLICIES),
+        "policy_layers": d.positive_int(),
+        "value_layers": d.positive_int(),
+        "value_hidden_size": d.count("0 = hidden_size"),
+        "activation": d.choice(ACTIVATIONS),
+        "actor_critic_init": d.choice(ACTOR_CRITIC_INITS),
+        "model_hidden_size": d.count("0 = hidden_size"),
+        "learning_rate": Domain("float", low=0.0, open_low=True),
+        "lr_schedule": d.choice(LR_SCHEDULES),
+        "adam_eps": Domain("float", low=0.0, open_low=True),
+        "max_grad_norm": Domain("float", low=0.0, open_low=True, infinite=True, note="inf = no clipping"),
+        "gamma": Domain("float", low=0.0, high=1.0),
+        "gae_lambda": Domain("float", low=0.0, high=1.0),
+        "clip_eps": Domain("float", low=0.0),
+        "entropy_coef": Domain("float", low=0.0),
+        "value_coef": Domain("float", low=0.0),
+        "model_coef": Domain("float", low=0.0),
+        "reward_scaling": Domain("float", low=0.0, open_low=True),
+        "normalize_rewards": d.BOOL,
+        "normalize_observations": d.BOOL,
+        "recompute_advantages": d.choice(ADVANTAGE_RECOMPUTE),
+        "normalize_before_update": d.BOOL,
+        "advantage_horizon": d.count("0 = the whole rollout"),
+        "advantage_estimator": d.choice(ADVANTAGE_ESTIMATORS),
+        "refilter": d.choice(REFILTER),
+        "total_steps": d.positive_int(),
+        "num_envs": d.positive_int(),
+        "unroll_length": d.positive_int(),
+        "seq_len": d.positive_int(),
+        "num_minibatches": d.positive_int(),
+        "update_epochs": d.positive_int(),
+        "model_epochs": d.count("0 = J jointly, Algorithm 1"),
+        "eval_every": d.count("0 = no evaluation"),
+        "num_eval_envs": d.positive_int(),
+        "deterministic_eval": d.BOOL,
+        "num_devices": d.count("0 = all devices"),
+        "seed": d.count(),
+        "num_seeds": d.positive_int(),
+        "log_every": d.positive_int(),
+        "out_dir": d.TEXT,
+        "preset": d.choice(PRESETS),
+        "checkpoint_every": d.count("0 = only the final"),
+        "keep_checkpoints": d.positive_int(),
+        "tensorboard": d.BOOL,
+    }
+
+
+DOMAINS: dict[str, Domain] = _domains()
+if set(DOMAINS) != {f.name for f in dataclasses.fields(Config)}:  # a new key needs its domain
+    raise AssertionError(
+        f"config.DOMAINS and Config differ in {set(DOMAINS) ^ {f.name for f in dataclasses.fields(Config)}}"
+    )
+
+
+def check_value(key: str, value: Any) -> None:
+    """ConfigError (one line: key, value, what is allowed) unless ``DOMAINS[key]`` admits ``value``."""
+    problem = DOMAINS[key].problem(key, value)
+    if problem:
+        raise ConfigError(problem)
 
 
 def check_corruption(etas, sigmas) -> None:
-    """ConfigError naming the first η outside [0, 1) (NaN included) or σ < 0."""
+    """ConfigError naming the first η outside [0, 1) (NaN included) or σ that is not a finite number >= 0."""
     for eta in etas:
-        if not 0.0 <= eta < 1.0:
-            raise ConfigError(f"eta={eta}: the missing ratio must lie in [0, 1)")
+        check_value("eta", eta)
     for sigma in sigmas:
-        if not sigma >= 0.0:
-            raise ConfigError(f"sigma={sigma}: the noise factor must be >= 0")
+        check_value("sigma", sigma)
 
 
 def check_burst_length(mechanism: str, burst_length: float) -> None:
     """ConfigError unless L is a finite number >= 1, given (≠ 1) only with mechanism=burst."""
-    is_number = isinstance(burst_length, (int, float)) and not isinstance(burst_length, bool)
-    if not is_number or not 1.0 <= burst_length < math.inf:
-        raise ConfigError(f"burst_length={burst_length!r}: must be a finite number >= 1 (1 = a fresh mask every step)")
+    check_value("burst_length", burst_length)
     if burst_length != 1.0 and mechanism != "burst":
         raise ConfigError(
             f"burst_length={burst_length:g} with mechanism={mechanism!r}: the burst length belongs to "
@@ -560,84 +643,24 @@ def check_burst_length(mechanism: str, burst_length: float) -> None:
 
 
 def validate(config: Config) -> None:
-    """Raises ConfigError naming the first bad key; checks sizes divide."""
+    """Raises ConfigError naming the first bad key: each value against its ``DOMAINS`` entry
+    (in field order), then the rules between keys (sizes that must divide, combinations)."""
     c = config
-    _choice("env", c.env, ENV_NAMES)
-    _choice("method", c.method, METHOD_NAMES)
-    _choice("mechanism", c.mechanism, MECHANISMS)
-    _choice("belief_features", c.belief_features, BELIEF_FEATURES)
-    _choice("policy", c.policy, POLICIES)
-    _choice("activation", c.activation, ACTIVATIONS)
-    _choice("actor_critic_init", c.actor_critic_init, ACTOR_CRITIC_INITS)
-    _choice("refilter", c.refilter, REFILTER)
-    _choice("lr_schedule", c.lr_schedule, LR_SCHEDULES)
-    _choice("advantage_estimator", c.advantage_estimator, ADVANTAGE_ESTIMATORS)
-    _choice("recompute_advantages", c.recompute_advantages, ADVANTAGE_RECOMPUTE)
-    _choice("predict_covariance", c.predict_covariance, PREDICT_COVARIANCE)
-    _choice("kalman_update", c.kalman_update, KALMAN_UPDATE)
-    _choice("backend", c.backend, BACKENDS)
+    for f in dataclasses.fields(Config):
+        check_value(f.name, getattr(c, f.name))
+    check_burst_length(c.mechanism, c.burst_length)
     if c.env == "swimmer" and c.resolved_backend == "mjx":
         raise ConfigError("backend='mjx' has no swimmer in Brax; use backend=generalized")
-    check_corruption([c.eta], [c.sigma])
-    check_burst_length(c.mechanism, c.burst_length)
-    for key in (
-        "episode_length",
-        "action_repeat",
-        "hidden_size",
-        "total_steps",
-        "num_envs",
-        "unroll_length",
-        "seq_len",
-        "num_minibatches",
-        "update_epochs",
-        "num_seeds",
-        "log_every",
-        "num_eval_envs",
-        "num_imputations",
-        "lstm_size",
-        "keep_checkpoints",
-        "policy_layers",
-        "value_layers",
-    ):
-        value = getattr(c, key)
-        if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-            raise ConfigError(f"{key}={value!r}: must be a positive integer")
-    for key in ("learning_rate", "adam_eps", "max_grad_norm", "reward_scaling", "min_std"):
-        value = getattr(c, key)
-        if not value > 0:
-            raise ConfigError(f"{key}={value}: must be > 0")
-    for key in ("gamma", "gae_lambda"):
-        value = getattr(c, key)
-        if not 0.0 <= value <= 1.0:
-            raise ConfigError(f"{key}={value}: must lie in [0, 1]")
-    for key in ("clip_eps", "entropy_coef", "value_coef", "model_coef"):
-        value = getattr(c, key)
-        if not value >= 0:
-            raise ConfigError(f"{key}={value}: must be >= 0")
-    for key in ("value_hidden_size", "model_hidden_size"):
-        value = getattr(c, key)
-        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-            raise ConfigError(f"{key}={value!r}: must be an integer >= 0 (0 = hidden_size)")
     if c.share_first_layer and c.model_hidden_size not in (0, c.hidden_size):
         raise ConfigError(
             f"model_hidden_size={c.model_hidden_size} with share_first_layer=True: the transition network "
             f"shares the policy's first layer of hidden_size={c.hidden_size} units; set share_first_layer=false "
             "or model_hidden_size=0"
         )
-    if not isinstance(c.eval_every, int) or c.eval_every < 0:
-        raise ConfigError(f"eval_every={c.eval_every!r}: must be an integer >= 0 (0 = no evaluation)")
-    if not isinstance(c.num_devices, int) or c.num_devices < 0:
-        raise ConfigError(f"num_devices={c.num_devices!r}: must be an integer >= 0 (0 = all devices)")
-    if not isinstance(c.checkpoint_every, int) or c.checkpoint_every < 0:
-        raise ConfigError(f"checkpoint_every={c.checkpoint_every!r}: must be an integer >= 0 (0 = only the final)")
-    if c.seed < 0:
-        raise ConfigError(f"seed={c.seed}: must be >= 0")
     if c.unroll_length % c.seq_len:
         raise ConfigError(
             f"seq_len={c.seq_len} does not divide unroll_length={c.unroll_length}; choose a seq_len that divides it"
         )
-    if not isinstance(c.advantage_horizon, int) or isinstance(c.advantage_horizon, bool) or c.advantage_horizon < 0:
-        raise ConfigError(f"advantage_horizon={c.advantage_horizon!r}: must be an integer >= 0 (0 = the whole rollout)")
     if c.advantage_horizon and c.unroll_length % c.advantage_horizon:
         raise ConfigError(
             f"advantage_horizon={c.advantage_horizon} does not divide unroll_length={c.unroll_length}; "
@@ -651,8 +674,6 @@ def validate(config: Config) -> None:
             f"seq_len={c.seq_len}; choose a seq_len that is a multiple of the window (Brax's Ant: "
             "seq_len=advantage_horizon=5), or recompute_advantages=epoch"
         )
-    if not isinstance(c.model_epochs, int) or isinstance(c.model_epochs, bool) or c.model_epochs < 0:
-        raise ConfigError(f"model_epochs={c.model_epochs!r}: must be an integer >= 0 (0 = J jointly, Algorithm 1)")
     if c.model_epochs:
         # Each conflict named with the value that removes it.
         conflicts = [
@@ -675,5 +696,3 @@ def validate(config: Config) -> None:
             f"{c.num_envs}·{c.unroll_length}/{c.seq_len}); change num_envs, "
             "unroll_length, seq_len or num_minibatches"
         )
-    if not c.out_dir:
-        raise ConfigError("out_dir='' : give a folder for run outputs")

@@ -44,6 +44,18 @@ BAD_INPUTS = [
     (["advantage_horizon=5"], "advantage_horizon=5 does not divide unroll_length=64"),
     (["value_hidden_size=-1"], "value_hidden_size=-1: must be an integer >= 0"),
     (["model_hidden_size=128"], "model_hidden_size=128 with share_first_layer=True"),
+    # non-finite numbers, where a finite one is needed (inf means "no clipping" for max_grad_norm only)
+    (["learning_rate=inf"], "learning_rate=inf: must be a finite number > 0"),
+    (["learning_rate=nan"], "learning_rate=nan: must be a finite number > 0"),
+    (["init_log_std=nan"], "init_log_std=nan: must be a finite number"),
+    (["sigma=inf"], "sigma=inf: must be a finite number >= 0"),
+    (["gamma=nan"], "gamma=nan: must be a finite number in [0, 1]"),
+    (["max_grad_norm=nan"], "max_grad_norm=nan: must be a number > 0 (inf = no clipping)"),
+    (["burst_length=inf", "mechanism=burst"], "burst_length=inf: must be a finite number >= 1"),
+    # the same key twice, an empty value
+    (["eta=0.1", "eta=0.2"], "eta given twice (eta=0.1 and eta=0.2); give it once"),
+    (["seed="], "seed= has no value"),
+    (["out_dir= "], "out_dir= has no value"),
 ]
 
 
