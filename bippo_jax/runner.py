@@ -8,7 +8,10 @@ whole run; between chunks the host
     it and its update, without saving the bad state (the last good checkpoint stays);
   * rewrites ``metrics.csv``, appends TensorBoard events and saves a full checkpoint;
 
-and a Ctrl-C at any point saves the last completed state and exits with status 130.
+and a Ctrl-C (SIGINT) or a SIGTERM (what schedulers send before they kill) at any point
+finishes the chunk in flight, saves it and exits with status 130 or 143; a second one exits
+at once, with the last saved checkpoint intact (a checkpoint is written into a temporary
+folder and renamed: a kill mid-save leaves the previous one as it was).
 Progress lines come from the program itself (``jax.debug.callback`` after every update).
 """
 
@@ -18,6 +21,7 @@ import dataclasses
 import functools
 import json
 import os
+import signal
 import sys
 import threading
 import time
@@ -34,8 +38,31 @@ from bippo_jax.config import RESUMABLE_KEYS, Config
 from bippo_jax.train import FAILURE_ORDER, TrainState, make_trainer
 
 INTERRUPTED = 130  # the shell's status for a process ended by SIGINT
+TERMINATED = 143  # ... and by SIGTERM
 FAILED = 1
 HEARTBEAT_S = 30.0
+
+
+class Terminated(KeyboardInterrupt):
+    """A SIGTERM, taken as a Ctrl-C is: finish the chunk, save, exit (status 143)."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated
+
+
+class _on_sigterm:
+    """Within the block, SIGTERM raises ``Terminated`` in the main thread (elsewhere: no change)."""
+
+    def __enter__(self):
+        self.previous = None
+        if threading.current_thread() is threading.main_thread():
+            self.previous = signal.signal(signal.SIGTERM, _raise_terminated)
+        return self
+
+    def __exit__(self, *exc):
+        if self.previous is not None:
+            signal.signal(signal.SIGTERM, self.previous)
 
 
 class _Relay:
@@ -184,24 +211,29 @@ def _last_good(run_dir: str) -> str:
     return f"the last good checkpoint is {found[-1].path} (update {found[-1].update})" if found else "no checkpoint"
 
 
-def _wait_or_finish(chunk: _Worker, first: int, last: int) -> tuple[Any, bool]:
-    """Waits for a chunk; on the first Ctrl-C, finishes it anyway so that it can be saved.
+def _wait_or_finish(chunk: _Worker, first: int, last: int) -> tuple[Any, KeyboardInterrupt | None]:
+    """Waits for a chunk; on the first Ctrl-C or SIGTERM, finishes it anyway so that it can be saved.
 
-    Returns (result, interrupted). A second Ctrl-C propagates (nothing more is saved).
+    Returns (result, the interrupt or None). A second one propagates (nothing more is saved).
     """
     try:
-        return chunk.wait(), False
-    except KeyboardInterrupt:
+        return chunk.wait(), None
+    except KeyboardInterrupt as stop:
         print(
             f"\ninterrupted: finishing updates {first}..{last} (in flight) to save them; Ctrl-C again to stop now",
             file=sys.stderr,
             flush=True,
         )
-        return chunk.wait(), True
+        return chunk.wait(), stop
 
 
 def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None = None) -> int:
     """Trains ``config`` into ``run_dir`` (from checkpoint ``resume`` if given); returns the exit status."""
+    with _on_sigterm():
+        return _train(config, run_dir, resume)
+
+
+def _train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None) -> int:
     program = programs(program_config(config))
     keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
     if resume is not None:
@@ -272,15 +304,19 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
             run.state = new_state
             run.save()
             if interrupted:
-                raise KeyboardInterrupt
+                raise interrupted
         train_s = time.perf_counter() - start
         progress.flush()
         return _finish(run, compile_s, train_s, sum(sizes))
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as stop:
+        status = TERMINATED if isinstance(stop, Terminated) else INTERRUPTED
         program.relay.target = None
         progress.flush()
         if run.update > run.saved_update:  # the interrupt hit the save of a completed chunk: save it again
-            run.save()
+            try:
+                run.save()
+            except KeyboardInterrupt:
+                pass  # a second one: stop now; the save is atomic, the last checkpoint stands
         print(
             f"stopped at update {run.update}; {_last_good(run_dir)}. "
             f"Resume with: python -m bippo_jax.train resume={run_dir}",
@@ -293,8 +329,8 @@ def train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | None
             if board is not None:
                 board.close()
             sys.stdout.flush()
-            os._exit(INTERRUPTED)
-        return INTERRUPTED
+            os._exit(status)
+        return status
     except (OSError, checkpoint.CheckpointError) as e:
         print(f"error: {e}; {_last_good(run_dir)}", file=sys.stderr)
         return FAILED

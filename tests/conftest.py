@@ -44,6 +44,7 @@ SLOWEST_FIRST = (
     "test_throughput.py",
     "test_data_parallel.py",
     "test_model_epochs.py",
+    "test_signals.py",
 )
 
 
