@@ -98,11 +98,14 @@ def save(
     config: Mapping[str, Any],
     metrics: Mapping[str, np.ndarray],
     keep: int,
+    devices: int | None = None,
 ) -> str:
     """Writes the checkpoint of ``update`` atomically, then prunes to the latest ``keep`` plus the best.
 
     Returns its path. An existing checkpoint of the same update is left as it is (the state
-    of one update is one state). Raises CheckpointError if anything cannot be written.
+    of one update is one state). ``devices``: how many devices the state was split over
+    (the sidecar's ``devices``; a resume checks it). Raises CheckpointError if anything
+    cannot be written.
     """
     root = checkpoint_dir(run_dir)
     final = os.path.join(root, f"ckpt_{update:06d}")
@@ -126,6 +129,7 @@ def save(
             "config": dict(config),
             "saved_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "jax": jax.__version__,
+            **({"devices": int(devices)} if devices is not None else {}),
             "sha256": {p: _sha256(os.path.join(tmp, p)) for p in _files(tmp)},
         }
         with open(os.path.join(tmp, META), "w") as f:

@@ -46,13 +46,21 @@ def _fail(message: str) -> int:
 def _resume_config(run_dir: str, overrides: dict[str, str]):
     """The latest checkpoint of ``run_dir`` and the resumed config (ConfigError if they don't fit)."""
     from bippo_jax import checkpoint
+    from bippo_jax.parallel import resolve_num_devices
 
     try:
         latest = checkpoint.find(run_dir, "latest")
-        saved = checkpoint.read_meta(latest.path)["config"]
+        meta = checkpoint.read_meta(latest.path)
     except checkpoint.CheckpointError as e:
         raise ConfigError(f"resume={run_dir!r}: {e}") from None
-    config = resume_config(saved, overrides)
+    config = resume_config(meta["config"], overrides)
+    devices = resolve_num_devices(config.num_devices, config.num_envs)
+    if meta.get("devices", devices) != devices:  # checkpoints before 2026-12-24 do not say
+        raise ConfigError(
+            f"resume={run_dir!r}: the run trained on {meta['devices']} device(s) and would continue on {devices}; "
+            f"a different split changes the order of the cross-device sums, so it would not continue bit for bit. "
+            f"Resume where {meta['devices']} device(s) are visible"
+        )
     if latest.update > config.num_updates:
         raise ConfigError(
             f"resume: the checkpoint is at update {latest.update}, beyond total_steps={config.total_steps} "

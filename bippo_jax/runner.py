@@ -35,6 +35,7 @@ import numpy as np
 from bippo_jax import checkpoint, run_io
 from bippo_jax.agent import Agent
 from bippo_jax.config import RESUMABLE_KEYS, Config
+from bippo_jax.parallel import resolve_num_devices
 from bippo_jax.train import FAILURE_ORDER, TrainState, make_trainer
 
 INTERRUPTED = 130  # the shell's status for a process ended by SIGINT
@@ -201,6 +202,7 @@ class _Run:
             config=self.config.to_dict(),
             metrics=self.history,
             keep=self.config.keep_checkpoints,
+            devices=resolve_num_devices(self.config.num_devices, self.config.num_envs),
         )
         self.saved_update = self.update
         return path

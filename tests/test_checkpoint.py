@@ -299,7 +299,7 @@ def test_evaluate_cli_executes_under_other_mechanisms(uninterrupted, tmp_path):
     [
         (["mechanism=mnar"], "mechanism='mnar' is unknown; allowed: mcar, mar, burst, dead"),
         (["mechanism=burst"], "mechanism=burst: the run trained under mcar; give burst_length="),
-        (["burst_length=0.5"], "burst_length=0.5: must be a finite number >= 1"),
+        (["burst_length=0.5"], "burst_length=0.5: must be >= 1 (1 = a fresh mask every step)"),
         (["eta=1.0"], "eta=1.0: the missing ratio must lie in [0, 1)"),
         (["sigma=-1"], "sigma=-1.0: the noise factor must be >= 0"),
         (["episodes=0"], "episodes='0': expected an integer >= 1"),

@@ -1,4 +1,5 @@
-"""Data parallel training on 4 simulated CPU devices equals the 1-device run with the same envs.
+"""Data parallel training on 4 simulated CPU devices equals the 1-device run with the same envs,
+and a run split over 4 devices checkpoints and resumes there bit for bit (elsewhere: refused).
 
 XLA's host platform is split into 4 devices (``--xla_force_host_platform_device_count``),
 which must be set before JAX starts, so the check runs in a subprocess. One BI-PPO program
@@ -63,3 +64,64 @@ def test_four_devices_train_what_one_device_trains():
     for a, b in zip(one["params"], four["params"], strict=True):
         np.testing.assert_allclose(b, a, rtol=2e-4, atol=1e-5)
     assert "num_envs=6 does not split over num_devices=4" in out["error"]
+
+
+RESUME_PROGRAM = """
+import json, os, shutil, sys
+import bippo_jax
+import jax
+from bippo_jax import checkpoint
+from bippo_jax.cli import main
+
+out = sys.argv[1]
+args = ["env=inverted_pendulum", "backend=spring", "method=bi", "mechanism=mar", "eta=0.3", f"total_steps={5 * 8 * 16}",
+        "num_envs=8", "unroll_length=16", "seq_len=8", "num_minibatches=2", "update_epochs=2", "episode_length=50",
+        "num_devices=0", "checkpoint_every=2", "keep_checkpoints=10", "tensorboard=false", f"out_dir={out}/full"]
+assert main(args) == 0
+(name,) = os.listdir(f"{out}/full")
+full = f"{out}/full/{name}"
+# the run as a kill after its checkpoint of update 2 leaves it (SIGKILL itself: tests/test_signals.py)
+shutil.copytree(full, f"{out}/killed")
+for c in checkpoint.list_checkpoints(f"{out}/killed"):
+    if c.update > 2:
+        shutil.rmtree(c.path)
+os.remove(f"{out}/killed/summary.json")
+assert main([f"resume={out}/killed"]) == 0
+meta = checkpoint.read_meta(checkpoint.find(full).path)
+print("RESULT" + json.dumps({"devices": meta["devices"], "sharded": len(jax.devices())}))
+"""
+
+
+def _with_devices(count: int) -> dict:
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={count}".strip()
+    return env
+
+
+def test_a_run_split_over_four_devices_resumes_on_four_bit_for_bit_and_is_refused_on_two(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-c", RESUME_PROGRAM, str(tmp_path)],
+        env=_with_devices(4),
+        capture_output=True,
+        text=True,
+        timeout=800,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    (line,) = [x for x in result.stdout.splitlines() if x.startswith("RESULT")]
+    assert json.loads(line[len("RESULT") :]) == {"devices": 4, "sharded": 4}
+    (name,) = os.listdir(tmp_path / "full")
+    full, killed = tmp_path / "full" / name, tmp_path / "killed"
+    assert (killed / "metrics.csv").read_bytes() == (full / "metrics.csv").read_bytes()
+    assert (killed / "params.msgpack").read_bytes() == (full / "params.msgpack").read_bytes()
+    # num_devices=0 (every device) on a machine with 2: refused before compiling, nothing written
+    before = sorted(os.listdir(killed / "checkpoints"))
+    refused = subprocess.run(
+        [sys.executable, "-m", "bippo_jax.train", f"resume={killed}"],
+        env=_with_devices(2),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert refused.returncode == 2, refused.stderr[-2000:]
+    assert "the run trained on 4 device(s) and would continue on 2" in refused.stderr
+    assert sorted(os.listdir(killed / "checkpoints")) == before
