@@ -168,6 +168,11 @@ def read_meta(path: str) -> dict[str, Any]:
         raise CheckpointError(f"checkpoint {path} is incomplete or corrupted: {META} is missing") from None
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise CheckpointError(f"checkpoint {path} is corrupted: {META} is unreadable ({e})") from None
+    if not isinstance(meta.get("format"), int) or meta["format"] > FORMAT_VERSION:
+        raise CheckpointError(
+            f"checkpoint {path} has format {meta.get('format')!r}; this version of bippo_jax reads format "
+            f"{FORMAT_VERSION} and older: it was written by a newer version"
+        )
     present = set(_files(path))
     for rel, digest in recorded.items():
         if rel not in present:

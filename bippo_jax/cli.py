@@ -50,9 +50,14 @@ def _resume_config(run_dir: str, overrides: dict[str, str]):
 
     try:
         latest = checkpoint.find(run_dir, "latest")
-        meta = checkpoint.read_meta(latest.path)
     except checkpoint.CheckpointError as e:
         raise ConfigError(f"resume={run_dir!r}: {e}") from None
+    try:
+        meta = checkpoint.read_meta(latest.path)
+    except checkpoint.CheckpointError as e:
+        earlier = checkpoint.list_checkpoints(run_dir)[:-1]
+        hint = f"; move {latest.path} aside to resume from update {earlier[-1].update}" if earlier else ""
+        raise ConfigError(f"resume={run_dir!r}: {e}{hint}") from None
     config = resume_config(meta["config"], overrides)
     devices = resolve_num_devices(config.num_devices, config.num_envs)
     if meta.get("devices", devices) != devices:  # checkpoints before 2026-12-24 do not say

@@ -497,7 +497,14 @@ ADDED_KEYS: dict[str, Any] = {"lr_schedule": "constant"}
 
 def saved_config(saved: dict[str, Any]) -> Config:
     """The Config of a saved run (a checkpoint's ``config``): keys it predates take their
-    ``ADDED_KEYS`` value, not the preset's current one, so it restores as it trained."""
+    ``ADDED_KEYS`` value, not the preset's current one, so it restores as it trained; a key
+    this version does not know (a run of a newer version) is a ConfigError that says so."""
+    unknown = sorted(set(saved) - {f.name for f in dataclasses.fields(Config)})
+    if unknown:
+        raise ConfigError(
+            f"the saved config has key(s) {', '.join(unknown)} that this version of bippo_jax does not know: "
+            "the run was written by a newer version; resume or load it with that version"
+        )
     return make_config({**{k: v for k, v in ADDED_KEYS.items() if k not in saved}, **saved})
 
 

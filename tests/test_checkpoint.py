@@ -13,6 +13,7 @@ import errno
 import json
 import math
 import os
+import re
 import shutil
 import signal
 
@@ -376,3 +377,75 @@ def test_load_policy_serves_any_method_bmi_draws_from_the_carried_key(tmp_path):
     other, _ = step(obs, mask, initial._replace(key=jax.random.PRNGKey(1)))
     assert not np.array_equal(other, action)  # another draw of the missing entry
     np.testing.assert_array_equal(step(obs, mask, initial)[0], action)  # deterministic given the key
+
+
+def _listing(root) -> dict[str, bytes]:
+    """Every file under ``root`` with its bytes: what 'nothing overwritten' compares."""
+    out = {}
+    for folder, _, files in os.walk(root):
+        for name in files:
+            path = os.path.join(folder, name)
+            out[os.path.relpath(path, root)] = read(path)
+    return out
+
+
+def _rewrite_meta(checkpoint_path, change) -> None:
+    path = os.path.join(checkpoint_path, "meta.json")
+    with open(path) as f:
+        meta = json.load(f)
+    change(meta)
+    with open(path, "w") as f:
+        json.dump(meta, f)
+
+
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        ("truncated_meta", "meta.json is unreadable"),
+        ("newer_format", "has format 2; this version of bippo_jax reads format 1 and older"),
+        ("newer_config", "the saved config has key(s) sensor_model that this version of bippo_jax does not know"),
+        ("no_checkpoint", "no checkpoint in"),
+    ],
+)
+def test_a_damaged_or_foreign_run_folder_is_refused_naming_the_problem_and_left_as_it_was(
+    uninterrupted, tmp_path, capsys, damage, message
+):
+    run_dir = copy_truncated(uninterrupted, tmp_path / "run", keep_update=4)
+    latest = checkpoint.find(run_dir).path
+    if damage == "truncated_meta":
+        meta = os.path.join(latest, "meta.json")
+        text = read(meta)
+        with open(meta, "wb") as f:
+            f.write(text[: len(text) // 2])
+    elif damage == "newer_format":
+        _rewrite_meta(latest, lambda m: m.update(format=2))
+    elif damage == "newer_config":
+        _rewrite_meta(latest, lambda m: m["config"].update(sensor_model="kalman"))
+    else:
+        shutil.rmtree(checkpoint.checkpoint_dir(run_dir))
+    before = _listing(run_dir)
+    assert main([f"resume={run_dir}"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+    if damage == "truncated_meta":  # the way out: the checkpoint before it
+        assert "aside to resume from update 2" in err
+    assert _listing(run_dir) == before
+    if damage != "no_checkpoint":
+        expected = ConfigError if damage == "newer_config" else checkpoint.CheckpointError
+        with pytest.raises(expected, match=re.escape(message)):
+            bippo_jax.load_policy(run_dir, which="latest")
+
+
+def test_a_run_of_an_older_version_and_a_metrics_csv_cut_mid_line_resume_to_the_uninterrupted_run(
+    uninterrupted, tmp_path
+):
+    run_dir = copy_truncated(uninterrupted, tmp_path / "run", keep_update=4)
+    # written before burst_length existed: the key is absent from its config and takes the default
+    _rewrite_meta(checkpoint.find(run_dir).path, lambda m: m["config"].pop("burst_length"))
+    # and killed while rewriting metrics.csv: the checkpoint's metrics, not the file, are the record
+    csv_path = os.path.join(run_dir, "metrics.csv")
+    text = read(csv_path)
+    with open(csv_path, "wb") as f:
+        f.write(text[: len(text) // 3])
+    assert main([f"resume={run_dir}"]) == 0
+    assert read(csv_path) == read(os.path.join(uninterrupted, "metrics.csv"))
