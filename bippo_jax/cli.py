@@ -11,6 +11,7 @@ TensorBoard event files, ``checkpoints/`` (full-state checkpoints) and ``params.
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 
 from bippo_jax.config import Config, ConfigError, make_config, parse_overrides, resume_config
@@ -21,8 +22,9 @@ USAGE = """usage: python -m bippo_jax.train [key=value ...]
 Trains BI-PPO (or a baseline) and writes a run folder under out_dir, with a full-state
 checkpoint every checkpoint_every updates. resume=RUN_DIR continues a run from its latest
 checkpoint with the checkpoint's config; only total_steps, log_every, checkpoint_every,
-keep_checkpoints, tensorboard and out_dir may be changed then. Ctrl-C saves a checkpoint
-and exits with status 130.
+keep_checkpoints, tensorboard and out_dir may be changed then. Ctrl-C (SIGINT) or SIGTERM
+saves a checkpoint and exits with status 130 or 143. A run whose arrays cannot fit in the
+device's free memory is refused before compiling (BIPPO_SKIP_MEMORY_CHECK=1 skips the check).
 Examples:
   python -m bippo_jax.train                       # the default for this machine
   python -m bippo_jax.train env=ant eta=0.3       # Ant, 30% missing (GPU preset on a GPU)
@@ -91,7 +93,11 @@ def main(argv: list[str] | None = None) -> int:
             latest, config = None, make_config(overrides)
         else:
             latest, config = _resume_config(resume_dir, overrides)
-        resolve_num_devices(config.num_devices, config.num_envs)
+        num_devices = resolve_num_devices(config.num_devices, config.num_envs)
+        if os.environ.get("BIPPO_SKIP_MEMORY_CHECK") != "1":
+            from bippo_jax import memory
+
+            memory.check_fits(config, num_devices)  # traced shapes only: seconds, before the compile
     except ConfigError as e:
         return _fail(str(e))
 

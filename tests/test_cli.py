@@ -59,6 +59,33 @@ BAD_INPUTS = [
 ]
 
 
+def test_a_run_that_cannot_fit_in_memory_is_refused_before_compiling(tmp_path, capsys):
+    start = time.perf_counter()
+    args = ["backend=spring", "num_envs=4194304", "unroll_length=64", "seq_len=64", "num_minibatches=64"]
+    assert main([*args, f"out_dir={tmp_path}"]) == 2
+    err = capsys.readouterr().err
+    assert "the run needs at least" in err and "GiB per device" in err and "lower num_envs=4194304" in err, err
+    assert err.count("\n") == 1 and not os.listdir(tmp_path)
+    assert time.perf_counter() - start < 60  # traced, not compiled
+
+
+def test_the_memory_estimate_grows_with_the_envs_the_steps_and_the_seeds():
+    from bippo_jax import memory
+
+    base = dict(backend="spring", num_envs=8, unroll_length=16, seq_len=8, num_minibatches=2)
+    small = memory.estimate(make_config(base))
+    assert 0 < small.state and 0 < small.rollout and small.evaluation == 0
+    doubled = memory.estimate(make_config({**base, "num_envs": 16, "unroll_length": 32}))
+    assert doubled.rollout == 4 * small.rollout  # envs × steps
+    seeds = memory.estimate(make_config({**base, "num_seeds": 3, "eval_every": 1}))
+    assert seeds.rollout == 3 * small.rollout and seeds.evaluation > 0
+    split = memory.estimate(make_config(base), num_devices=4)
+    assert split.rollout == small.rollout // 4 and split.state < small.state
+    with pytest.raises(ConfigError, match="the run needs at least"):
+        memory.check_fits(make_config(base), limit=small.total - 1)
+    assert memory.check_fits(make_config(base), limit=small.total) == small
+
+
 @pytest.mark.parametrize("args, message", BAD_INPUTS)
 def test_bad_input_is_rejected_with_a_message_naming_the_key(args, message, tmp_path, capsys):
     assert main([*args, f"out_dir={tmp_path}"]) == 2
