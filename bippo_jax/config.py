@@ -16,6 +16,7 @@ import json
 from typing import Any
 
 from bippo_jax import domains
+from bippo_jax.config_docs import MEANINGS
 from bippo_jax.domains import Domain
 
 ENV_NAMES = (
@@ -618,9 +619,10 @@ def _domains() -> dict[str, Domain]:
 
 
 DOMAINS: dict[str, Domain] = _domains()
-if set(DOMAINS) != {f.name for f in dataclasses.fields(Config)}:  # a new key needs its domain
+_FIELDS = {f.name for f in dataclasses.fields(Config)}
+if not set(DOMAINS) == set(MEANINGS) == _FIELDS:  # a new key needs its domain and its meaning
     raise AssertionError(
-        f"config.DOMAINS and Config differ in {set(DOMAINS) ^ {f.name for f in dataclasses.fields(Config)}}"
+        f"config.DOMAINS, config_docs.MEANINGS and Config differ in {sorted((set(DOMAINS) | set(MEANINGS)) ^ _FIELDS)}"
     )
 
 

@@ -173,15 +173,15 @@ def test_tiny_cli_run_writes_config_metrics_and_params(tmp_path):
     assert (run_dir / "params.msgpack").stat().st_size > 1000
 
 
-def test_readme_documents_every_config_key():
-    import dataclasses
+def test_the_configuration_page_is_generated_from_the_config_and_current():
     import pathlib
 
-    from bippo_jax.config import Config
+    from bippo_jax import config_docs
 
-    readme = (pathlib.Path(__file__).parents[1] / "README.md").read_text()
-    missing = [f.name for f in dataclasses.fields(Config) if f"| `{f.name}` |" not in readme]
-    assert not missing, f"README's config table lacks {missing}"
+    page = (pathlib.Path(__file__).parents[1] / "docs" / "configuration.md").read_text()
+    assert page == config_docs.markdown(), "stale: python -m bippo_jax.config_docs > docs/configuration.md"
+    assert "| `burst_length` | 1.0 |  |  | a finite number >= 1 (1 = a fresh mask every step) |" in page
+    assert "| `model_epochs` | 0 |  | 1 for `bi` |" in page
 
 
 def test_resume_of_a_folder_without_checkpoints_is_a_clear_error(tmp_path, capsys):
