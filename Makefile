@@ -21,7 +21,7 @@ export XLA_FLAGS := --xla_cpu_use_fusion_emitters=false $(XLA_FLAGS)
 # 5 GiB; raise this only with the memory for it.
 TEST_WORKERS ?= 2
 
-.PHONY: train test lint install clean
+.PHONY: train test test-fast lint install clean
 
 $(BIN)/.installed: pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -40,6 +40,9 @@ lint: $(BIN)/.installed
 
 test: $(BIN)/.installed lint
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
+
+test-fast: $(BIN)/.installed lint
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not slow" tests
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -48,7 +48,17 @@ SLOWEST_FIRST = (
 )
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: a file that compiles several programs (make test-fast leaves it out)")
+
+
 def pytest_collection_modifyitems(items):
+    import pytest
+
+    for item in items:  # the slow files: what `make test-fast` (-m "not slow") leaves out
+        if item.path.name in SLOWEST_FIRST:
+            item.add_marker(pytest.mark.slow)
+
     def rank(item):
         name = item.path.name
         return SLOWEST_FIRST.index(name) if name in SLOWEST_FIRST else len(SLOWEST_FIRST)
