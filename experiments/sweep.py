@@ -649,13 +649,28 @@ def parse_tests(specs: list[str]) -> list:
     return tests
 
 
+def command_flags(args: argparse.Namespace) -> str:
+    """The flags that reproduce ``args``: a switch as itself, a repeated flag once per value."""
+    words = []
+    for key, value in vars(args).items():
+        if value in (None, False, [], ""):
+            continue
+        flag = f"--{key.replace('_', '-')}"
+        if value is True:
+            words.append(flag)
+        elif isinstance(value, list):
+            words += [f"{flag} {v}" for v in value]
+        else:
+            words.append(f"{flag} {value}")
+    return " ".join(words)
+
+
 def write_summary(args: argparse.Namespace, specs: list[dict], status: dict, wall_s: float) -> None:
     from benchmarks.report import run_header
 
     summary = {
         **run_header(),
-        "command": "python -m experiments.sweep "
-        + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v not in (None, False, [], "")),
+        "command": "python -m experiments.sweep " + command_flags(args),
         "layout": args.layout,
         "seeds": args.seeds,
         "episodes": args.episodes,
