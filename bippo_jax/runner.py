@@ -66,6 +66,31 @@ class _on_sigterm:
             signal.signal(signal.SIGTERM, self.previous)
 
 
+class _signals_held:
+    """Within the block SIGINT and SIGTERM are held, not raised: a checkpoint being written
+    (orbax's threads, tensorstore) is finished, then the first held signal is raised as a
+    Ctrl-C or ``Terminated``. An interrupt inside orbax surfaces as one of its own errors
+    and would turn an orderly stop into a failed save. Main thread only (elsewhere: no change)."""
+
+    def __enter__(self):
+        self.held: int | None = None
+        self.previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self.previous[signum] = signal.signal(signum, self._hold)
+        return self
+
+    def _hold(self, signum, frame):
+        self.held = self.held or signum
+
+    def __exit__(self, exc_type, exc, tb):
+        for signum, handler in self.previous.items():
+            signal.signal(signum, handler)
+        if self.held is not None and exc_type is None:
+            raise Terminated if self.held == signal.SIGTERM else KeyboardInterrupt
+        return False
+
+
 class _Relay:
     """The progress callback compiled into the program; forwards to the current run's printer."""
 
@@ -304,7 +329,8 @@ def _train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | Non
                 )
                 return FAILED
             run.state = new_state
-            run.save()
+            with _signals_held():
+                run.save()
             if interrupted:
                 raise interrupted
         train_s = time.perf_counter() - start
@@ -316,7 +342,8 @@ def _train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | Non
         progress.flush()
         if run.update > run.saved_update:  # the interrupt hit the save of a completed chunk: save it again
             try:
-                run.save()
+                with _signals_held():
+                    run.save()
             except KeyboardInterrupt:
                 pass  # a second one: stop now; the save is atomic, the last checkpoint stands
         print(

@@ -1,7 +1,8 @@
 """Real signals to a running ``python -m bippo_jax.train``, in subprocesses.
 
-SIGINT and SIGTERM finish the chunk in flight, save it and exit (130, 143); SIGKILL in the
-middle of writing a checkpoint leaves the previous one loadable; a second SIGINT exits at
+SIGINT and SIGTERM finish the chunk in flight, save it and exit (130, 143); one that
+arrives while a checkpoint is written lets the write finish; SIGKILL in the middle of
+writing a checkpoint leaves the previous one loadable; a second SIGINT exits at
 once with the last checkpoint intact. Each interrupted run is then resumed and must give
 the uninterrupted run's metrics byte for byte. One tiny BI-PPO config (the spring backend:
 the cheapest env to compile), checkpointed after every update; the processes share a
@@ -36,8 +37,9 @@ ARGS = [
     "log_every=10",
     "tensorboard=false",
 ]
-# The SIGKILL test's process: checkpoint.save stalls after the state is written into its
-# temporary folder and before the metrics and the rename, on the save of update STALL_AT.
+# The SIGKILL and SIGTERM-mid-save tests' process: checkpoint.save stalls after the state is
+# written into its temporary folder and before the metrics and the rename, on the save of
+# update STALL_AT; an interrupt there becomes a writer's error, as one inside orbax does.
 STALL_AT = 3
 STALLING_MAIN = f"""
 import os, sys, time
@@ -47,7 +49,10 @@ savez = np.savez
 def stalling_savez(path, **arrays):
     if "ckpt_{STALL_AT:06d}" in str(path):
         open(os.environ["STALL_MARKER"], "w").close()
-        time.sleep(600)
+        try:
+            time.sleep(float(os.environ.get("STALL_S", "600")))
+        except KeyboardInterrupt as e:  # as orbax's writer threads turn an interrupt into their own error
+            raise RuntimeError("interrupted inside the checkpoint writer") from e
     return savez(path, **arrays)
 checkpoint.np.savez = stalling_savez
 from bippo_jax.cli import main
@@ -163,6 +168,22 @@ def test_sigkill_mid_checkpoint_leaves_the_previous_one_and_resume_gives_the_uni
     checkpoint.read_meta(checkpoint.find(run_dir).path)  # the previous one verifies
     resume(environment, run_dir)
     assert not any(".tmp-" in name for name in os.listdir(root))
+    assert metrics_of(run_dir) == metrics_of(uninterrupted)
+
+
+def test_a_sigterm_while_a_checkpoint_is_written_lets_it_finish_then_stops(environment, uninterrupted, tmp_path):
+    marker = tmp_path / "stalled"
+    out = tmp_path / "runs"
+    stall = {"STALL_MARKER": str(marker), "STALL_S": "3"}
+    process = start(environment, out, code=STALLING_MAIN, env_extra=stall)
+    wait_until(marker.exists, process)
+    process.send_signal(signal.SIGTERM)  # inside the save of update 3
+    code, err = finish(process)
+    assert code == 143, err[-2000:]
+    run_dir = run_dir_of(out)
+    assert [c.update for c in checkpoint.list_checkpoints(run_dir)] == [1, 2, 3]  # finished, not torn
+    checkpoint.read_meta(checkpoint.find(run_dir).path)
+    resume(environment, run_dir)
     assert metrics_of(run_dir) == metrics_of(uninterrupted)
 
 
