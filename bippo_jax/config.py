@@ -500,7 +500,7 @@ def saved_config(saved: dict[str, Any]) -> Config:
     """The Config of a saved run (a checkpoint's ``config``): keys it predates take their
     ``ADDED_KEYS`` value, not the preset's current one, so it restores as it trained; a key
     this version does not know (a run of a newer version) is a ConfigError that says so."""
-    unknown = sorted(set(saved) - {f.name for f in dataclasses.fields(Config)})
+    unknown = sorted(set(saved) - set(_field_types()))
     if unknown:
         raise ConfigError(
             f"the saved config has key(s) {', '.join(unknown)} that this version of bippo_jax does not know: "

@@ -45,7 +45,7 @@ import numpy as np
 from bippo_jax import normalization
 from bippo_jax.agent import Agent
 from bippo_jax.belief import Belief
-from bippo_jax.config import MECHANISMS, Config, ConfigError, check_burst_length, check_corruption, parse_overrides
+from bippo_jax.config import Config, ConfigError, check_burst_length, check_corruption, check_value, parse_overrides
 from bippo_jax.rollout import (
     Corruption,
     EpisodeMetrics,
@@ -135,10 +135,6 @@ def settings_grid(
     etas = [config.eta] if etas is None else list(etas)
     sigmas = [config.sigma] if sigmas is None else list(sigmas)
     mechanisms = [config.mechanism] if mechanisms is None else list(mechanisms)
-    check_corruption(etas, sigmas)
-    for mechanism in mechanisms:
-        if mechanism not in MECHANISMS:
-            raise ConfigError(f"mechanism={mechanism!r} is unknown; allowed: {', '.join(MECHANISMS)}")
     if burst_lengths is None:
         burst_lengths = [config.burst_length] if config.mechanism == "burst" else None
     if "burst" in mechanisms and burst_lengths is None:
@@ -150,13 +146,14 @@ def settings_grid(
         lengths = burst_lengths if mechanism == "burst" else [None]
         for eta, sigma, length in itertools.product(etas, sigmas, lengths):
             settings.append(TestSetting(mechanism, eta, sigma, length))
+    for test in settings:
+        check_test_setting(test)
     return settings
 
 
 def check_test_setting(test: TestSetting) -> None:
     """ConfigError naming the field of ``test`` that is not allowed."""
-    if test.mechanism not in MECHANISMS:
-        raise ConfigError(f"mechanism={test.mechanism!r} is unknown; allowed: {', '.join(MECHANISMS)}")
+    check_value("mechanism", test.mechanism)
     check_corruption([] if test.eta is None else [test.eta], [] if test.sigma is None else [test.sigma])
     if test.mechanism == "burst":
         if test.burst_length is None:
@@ -617,15 +614,10 @@ def parse_args(argv: Sequence[str]) -> tuple[str, dict[str, Any]]:
     if "sigma" in overrides:
         kwargs["sigmas"] = _floats("sigma", overrides["sigma"])
     check_corruption(kwargs.get("etas", []), kwargs.get("sigmas", []))
-    if "mechanism" in overrides:
+    if "mechanism" in overrides:  # checked with the rest of the grid by settings_grid, before compiling
         kwargs["mechanisms"] = [m.strip() for m in overrides["mechanism"].split(",") if m.strip()]
-        for mechanism in kwargs["mechanisms"]:
-            if mechanism not in MECHANISMS:
-                raise ConfigError(f"mechanism={mechanism!r} is unknown; allowed: {', '.join(MECHANISMS)}")
     if "burst_length" in overrides:
         kwargs["burst_lengths"] = _floats("burst_length", overrides["burst_length"])
-        for length in kwargs["burst_lengths"]:
-            check_burst_length("burst", length)
     kwargs["num_episodes"] = _count("episodes", overrides.get("episodes", "10"), 1)
     kwargs["seed"] = _count("seed", overrides.get("seed", "0"), 0)
     kwargs["seed_index"] = _count("seed_index", overrides.get("seed_index", "0"), 0)
