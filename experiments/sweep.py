@@ -272,14 +272,14 @@ def run_program(
         if not row["finite"]:
             print(f"[{name}] WARNING: η={eta:g} σ={sigma:g} seed {seed}: a non-finite result ({row})", flush=True)
         rows.append(row)
-        for test, episodes in zip(test_settings, result.tests, strict=True):
+        for test, tested in zip(test_settings, result.tests, strict=True):
             tests.append(
                 dict(task=config.env, method=config.method, eta=eta, sigma=sigma, seed=seed)
                 | dict(train_mechanism=config.mechanism, test_mechanism=test.mechanism)
                 | dict(test_eta=eta if test.eta is None else test.eta)
                 | dict(test_sigma=sigma if test.sigma is None else test.sigma)
                 | dict(test_burst_length=test.burst_length)
-                | summarize(jax.tree.map(lambda x, i=i: x[i], episodes))
+                | summarize(jax.tree.map(lambda x, i=i: x[i], tested))
             )
         for update, reward in zip(result.eval_updates[i], result.eval_returns[i], strict=True):
             curves.append(
