@@ -13,7 +13,7 @@ ARGS ?=
 # a tiny MJX BI-PPO train_fn at the tests' settings compiled in 23 s instead of 46 s
 # (benchmarks/results/cpu-compile-flags-2026-12-17.md). A user's own XLA_FLAGS come after
 # and win. XLA aborts on a flag it does not know: the jaxlib that constraints.txt pins (0.10.2)
-# has it, jaxlib 0.11.2 does not (checked on the GPU machine, session 25).
+# has it, jaxlib 0.11.2 does not (checked on an H100 machine, 2026-12-17).
 export XLA_FLAGS := --xla_cpu_use_fusion_emitters=false $(XLA_FLAGS)
 # The suite is bound by single-threaded XLA compiles: two worker processes keep both of a
 # 2-core machine's cores busy (924 s -> 685 s cold). Each test file stays in one worker, so

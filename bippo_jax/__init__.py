@@ -45,7 +45,7 @@ if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
         )
 
 
-# GPU compile defaults (issue 5; benchmarks/README.md, sessions 25 and 35). On an H100, BI-PPO's
+# GPU compile defaults (issue 5; measured in benchmarks/README.md). On an H100, BI-PPO's
 # train_fn at the headline layout (Ant, 4096 envs, model_epochs=1, autotune 0) compiled in
 # 48.0 s instead of 67.0 s with the first two, and ran at 459,926 instead of 415,303 steps/s:
 # - XLA compiles matrix products as Triton gemm fusions by default, each its own Triton -> LLVM
