@@ -87,13 +87,19 @@ class Agent:
         state, extra = policy_input
         return self._heads(params, Imputation(state=state, extra=extra, imputed=state, loss=jnp.zeros(())))
 
-    def unroll(self, params, state, inputs: StepInput, noise_var: jax.Array) -> tuple[Any, AgentOutput]:
-        """``step`` over a time-major sequence (inputs [T, ...]) with ``lax.scan``."""
+    def unroll(
+        self, params, state, inputs: StepInput, noise_var: jax.Array, unroll: int | bool = 1
+    ) -> tuple[Any, AgentOutput]:
+        """``step`` over a time-major sequence (inputs [T, ...]): the imputer by ``lax.scan``
+        (``unroll`` as in ``lax.scan``), then π and V at every step at once, as the heads read
+        a step's imputation and nothing carried."""
+        first_layer = self.first_layer_fn(params)
 
         def body(carry, inp):
-            return self.step(params, carry, inp, noise_var)
+            return self.imputer.step(params["imputer"], carry, inp, noise_var, first_layer)
 
-        return jax.lax.scan(body, state, inputs)
+        last, imputations = jax.lax.scan(body, state, inputs, unroll=unroll)
+        return last, jax.vmap(lambda imputation: self._heads(params, imputation))(imputations)
 
     def replay(self, params, state, inputs: StepInput, noise_var: jax.Array) -> tuple[Any, AgentOutput]:
         """``unroll``'s values and gradients, with the time steps computed in parallel where
@@ -115,7 +121,8 @@ class Agent:
         recomputes what has a gradient (BI: the prior and the model loss, not the Kalman
         update). The final state comes back as a value only (under the stop-gradient), as the
         update never differentiates it. An LSTM (``dr``, ``adr``) trains through its state
-        (truncated BPTT), so it is unrolled as is.
+        (truncated BPTT), so it is unrolled: its cell alone in the sequential loop, the heads
+        after it over every step at once (``unroll``).
         """
         if self.imputer.trains_through_state:
             return self.unroll(params, state, inputs, noise_var)

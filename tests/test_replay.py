@@ -100,6 +100,43 @@ def test_replay_matches_unroll_in_values_and_gradients(method):
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5 * scale + 1e-7, err_msg=jax.tree_util.keystr(path))
 
 
+def step_by_step(agent: Agent):
+    """The reference both are held to: ``agent.step`` (the rollout's one step) in a Python loop."""
+
+    def run(params, state, inputs: StepInput, noise_var):
+        outs = []
+        for t in range(T):
+            state, out = agent.step(params, state, jax.tree.map(lambda x, t=t: x[t], inputs), noise_var)
+            outs.append(out)
+        return state, jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
+
+    return run
+
+
+@pytest.mark.parametrize("method", ["ppo", "bi", "bmi", "dr", "adr"])
+def test_unroll_matches_acting_step_by_step(method):
+    """``unroll`` scans the imputer and runs the heads after it: the same values and gradients
+    as acting one step at a time, scanned or fully unrolled."""
+    agent = make(method)
+    params = perturbed(agent.init(jax.random.PRNGKey(0)))
+    start = start_state(agent, params)
+    inputs = sequence()
+    reference = step_by_step(agent)
+    grad_ref = jax.jit(jax.grad(loss_of(reference, agent, inputs)))(params, start)
+    for unroll in (1, True):
+        run = lambda p, s, x, v, unroll=unroll: agent.unroll(p, s, x, v, unroll=unroll)  # noqa: E731
+        for a, b in zip(
+            jax.tree.leaves(jax.jit(reference)(params, start, inputs, NOISE_VAR)),
+            jax.tree.leaves(jax.jit(run)(params, start, inputs, NOISE_VAR)),
+            strict=True,
+        ):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6 * float(jnp.abs(a).max(initial=0.0)) + 1e-7)
+        grad = jax.jit(jax.grad(loss_of(run, agent, inputs)))(params, start)
+        for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(grad_ref), jax.tree.leaves(grad), strict=True):
+            scale = float(jnp.abs(a).max(initial=0.0))
+            np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5 * scale + 1e-7, err_msg=jax.tree_util.keystr(path))
+
+
 def test_replay_in_parallel_would_be_wrong_for_a_state_trained_through_time():
     """The check above has teeth: run the LSTM's sequence in parallel and its gradient differs."""
     agent = make("dr")
