@@ -34,7 +34,7 @@ METHOD_NAMES = ("bi", "ppo", "zero", "fa", "bmi", "ei", "dr", "adr")
 MECHANISMS = ("mcar", "mar", "burst", "dead")  # bippo_jax.corruption.MECHANISMS
 BELIEF_FEATURES = ("mean", "diag", "cholesky")
 BACKENDS = ("auto", "mjx", "generalized", "positional", "spring")
-PRESETS = ("auto", "cpu", "paper", "gpu")
+PRESETS = ("auto", "cpu", "paper", "gpu", "brax")
 POLICIES = ("gaussian", "tanh_gaussian")  # bippo_jax.policy.POLICIES (config imports no JAX)
 ACTIVATIONS = ("tanh", "swish")  # bippo_jax.networks.ACTIVATIONS
 REFILTER = ("minibatch", "epoch")
@@ -381,6 +381,27 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         log_every=5,
     ),
 }
+# Brax's PPO as its trainer runs Ant (brax.training.agents.ppo.train with the published Ant
+# settings, benchmarks/brax_ppo.py's PUBLISHED_ANT): the gpu preset's layout and networks
+# with Brax's loss and policy choices. 65,536 sequences of 5 steps per update, GAE inside
+# each from its own bootstrap V, recomputed in every minibatch with the current V
+# (Brax computes them inside its loss); Brax's advantage; the normalizer updated before the
+# update; tanh-squashed Gaussian with σ(s) from the policy network; entropy bonus 1e-2;
+# clip 0.3; Adam ε 1e-8; lecun-uniform kernels. Brax's value loss is ½·½ E[(V − v)²]
+# (compute_ppo_loss with vf_coefficient=0.5), ours λv·½ E[(V − v)²]: λv = 0.5.
+# tests/test_brax_reference.py holds the loss to Brax's own compute_ppo_loss under it.
+_PRESET_VALUES["brax"] = _PRESET_VALUES["gpu"] | dict(
+    seq_len=5,
+    policy="tanh_gaussian",
+    entropy_coef=0.01,
+    clip_eps=0.3,
+    adam_eps=1e-8,
+    advantage_estimator="brax",
+    recompute_advantages="minibatch",
+    actor_critic_init="lecun_uniform",
+    normalize_before_update=True,
+    value_coef=0.5,
+)
 
 # A preset's values for one method, applied over the preset's own and under the user's keys.
 # gpu, bi: the update in two phases (model_epochs=1) instead of Algorithm 1's joint update
@@ -398,6 +419,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
 # the joint update.
 _PRESET_METHOD_VALUES: dict[str, dict[str, dict[str, Any]]] = {
     "gpu": {"bi": dict(model_epochs=1)},
+    "brax": {"bi": dict(model_epochs=1)},
 }
 
 

@@ -154,7 +154,10 @@ MEANINGS: dict[str, str] = {
     "num_seeds": "seeds trained at once with vmap",
     "log_every": "updates between progress lines",
     "out_dir": "folder for run folders",
-    "preset": "`auto` (gpu on a GPU, else cpu), `cpu`, `paper`, `gpu`",
+    "preset": (
+        "`auto` (gpu on a GPU, else cpu), `cpu`, `paper`, `gpu`, "
+        "`brax` (the `gpu` layout with Brax's PPO loss and policy choices)"
+    ),
     "checkpoint_every": (
         "updates between full-state checkpoints; the CLI runs chunks of this many updates (0 = only the "
         "final checkpoint)"
@@ -174,7 +177,10 @@ linearly to 0, 2M steps, reward normalization, gradient clipping at 0.5, the MAR
 minibatches, 4 epochs, γ = 0.97, reward scaling 10, GAE within 5-step windows, no gradient
 clipping) and Brax's Ant network shapes (policy 4×32, value 5×256, swish), with no entropy
 bonus and a quieter initial policy (σ₀ = e⁻¹). `preset=auto` (the command line's default)
-is `gpu` on a GPU and `cpu` elsewhere. Empty cells keep the default. The `gpu` preset was
+is `gpu` on a GPU and `cpu` elsewhere. `brax` is the `gpu` layout with the rest of Brax's
+PPO (its loss, advantage, tanh policy, normalizer order, initializer): its column shows
+only where it differs from `gpu`; under it our loss equals Brax's own `compute_ppo_loss`
+(`tests/test_brax_reference.py`). Empty cells keep the default. The `gpu` preset was
 tuned on Ant only: on another task it is a starting point, not a tuned setting.
 
 "Admits" is the key's declared domain (`config.DOMAINS`): any other value is refused before
@@ -204,13 +210,26 @@ def preset_cell(preset: str, key: str) -> str:
     return ", ".join(parts)
 
 
+def _differs_from_gpu(preset: str, key: str) -> bool:
+    """True where ``preset`` (built on ``gpu``) sets ``key`` otherwise than ``gpu`` does."""
+    from bippo_jax.config import _PRESET_VALUES, Config
+
+    default = getattr(Config, key)
+    return _PRESET_VALUES[preset].get(key, default) != _PRESET_VALUES["gpu"].get(key, default)
+
+
 def markdown() -> str:
     """docs/configuration.md: the intro, then one table row per key."""
     from bippo_jax.config import DOMAINS, Config
 
-    lines = [INTRO, "| key | default (`cpu`) | `paper` | `gpu` | admits | meaning |", "|---|---|---|---|---|---|"]
+    lines = [
+        INTRO,
+        "| key | default (`cpu`) | `paper` | `gpu` | `brax` | admits | meaning |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for f in dataclasses.fields(Config):
-        cells = [f"`{f.name}`", _cell(f.default), preset_cell("paper", f.name), preset_cell("gpu", f.name)]
+        brax = preset_cell("brax", f.name) if _differs_from_gpu("brax", f.name) else ""
+        cells = [f"`{f.name}`", _cell(f.default), preset_cell("paper", f.name), preset_cell("gpu", f.name), brax]
         cells += [_cell(DOMAINS[f.name].describe()), MEANINGS[f.name]]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -180,7 +180,7 @@ def test_the_configuration_page_is_generated_from_the_config_and_current():
 
     page = (pathlib.Path(__file__).parents[1] / "docs" / "configuration.md").read_text()
     assert page == config_docs.markdown(), "stale: python -m bippo_jax.config_docs > docs/configuration.md"
-    assert "| `burst_length` | 1.0 |  |  | a finite number >= 1 (1 = a fresh mask every step) |" in page
+    assert "| `burst_length` | 1.0 |  |  |  | a finite number >= 1 (1 = a fresh mask every step) |" in page
     assert "| `model_epochs` | 0 |  | 1 for `bi` |" in page
 
 
