@@ -38,11 +38,14 @@ METRICS = (
 
 
 def _training(row: dict) -> tuple:
-    return row["task"], row["train_mechanism"], row["eta"], row["sigma"]
+    """(task, train mechanism, its burst length or None, train η, σ); tests.csv files written
+    before the train_burst_length column read None."""
+    length = row.get("train_burst_length")
+    return row["task"], row["train_mechanism"], None if length in (None, "") else length, row["eta"], row["sigma"]
 
 
 def per_seed(tests: list[dict], key: str) -> dict[tuple, list[float]]:
-    """(task, train mechanism, train η, σ, method, test mechanism, test η, L) → [value per seed]."""
+    """(task, train mechanism, train L, train η, σ, method, test mechanism, test η, L) → [value per seed]."""
     out: dict[tuple, list[float]] = defaultdict(list)
     for r in sorted(tests, key=lambda r: r["seed"]):
         test = (r["test_mechanism"], r["test_eta"], r["test_burst_length"])
@@ -65,34 +68,40 @@ def _burst_lengths(tests: list[dict], training: tuple, eta: float) -> list[float
     )
 
 
+def _training_columns(training: tuple) -> dict:
+    task, mech, length, eta, sigma = training
+    return dict(task=task, train_mechanism=mech, train_burst_length=length, train_eta=eta, train_sigma=sigma)
+
+
 def claims(tests: list[dict]) -> list[dict]:
     """BI against each method under every test setting, and the degradation from the
     shortest to the longest burst (at the training η), each with its bootstrap interval."""
     out = []
     for key, metric, _, sign in METRICS:
         values = per_seed(tests, key)
-        for (task, mech, eta, sigma, method, test_mech, test_eta, length), theirs in sorted(values.items(), key=_order):
-            ours = values.get((task, mech, eta, sigma, "bi", test_mech, test_eta, length))
+        for (*training, method, test_mech, test_eta, length), theirs in sorted(values.items(), key=_order):
+            ours = values.get((*training, "bi", test_mech, test_eta, length))
             if method == "bi" or not ours:
                 continue
             diff, low, high, _ = stats.difference(ours, theirs)
             verdict = stats.verdict(*sorted((sign * low, sign * high)))  # positive = the claim's direction
             claim = f"bi {'>' if sign > 0 else '<'} {method}"
             out.append(
-                dict(task=task, train_mechanism=mech, train_eta=eta, train_sigma=sigma, claim=claim, metric=metric)
+                _training_columns(training)
+                | dict(claim=claim, metric=metric)
                 | dict(test_mechanism=test_mech, test_eta=test_eta, test_burst_length=length)
                 | dict(difference=diff, ci_low=low, ci_high=high, verdict=verdict)
             )
     values = per_seed(tests, "reward_mean")
     for training in sorted({_training(r) for r in tests}, key=str):
-        lengths = _burst_lengths(tests, training, training[2])
+        lengths = _burst_lengths(tests, training, training[3])
         if len(lengths) < 2:
             continue
         short, long = lengths[0], lengths[-1]
 
         def drop(method, short=short, long=long, training=training):  # per seed: reward(short) − reward(long)
-            a = values.get((*training, method, "burst", training[2], short), [])
-            b = values.get((*training, method, "burst", training[2], long), [])
+            a = values.get((*training, method, "burst", training[3], short), [])
+            b = values.get((*training, method, "burst", training[3], long), [])
             return np.asarray(a) - np.asarray(b) if len(a) == len(b) and a else None
 
         ours = drop("bi")
@@ -101,11 +110,10 @@ def claims(tests: list[dict]) -> list[dict]:
             if method == "bi" or ours is None or theirs is None:
                 continue
             diff, low, high, verdict = stats.difference(theirs, ours)
-            task, mech, eta, sigma = training
             out.append(
-                dict(task=task, train_mechanism=mech, train_eta=eta, train_sigma=sigma)
+                _training_columns(training)
                 | dict(claim=f"bi degrades less than {method}", metric=f"reward drop L={short:g} to L={long:g}")
-                | dict(test_mechanism="burst", test_eta=eta, test_burst_length=long)
+                | dict(test_mechanism="burst", test_eta=training[3], test_burst_length=long)
                 | dict(difference=diff, ci_low=low, ci_high=high, verdict=verdict)
             )
     return out
@@ -119,7 +127,7 @@ def figure(tests: list[dict], training: tuple, path: str) -> bool:
     import matplotlib.pyplot as plt
 
     rows = [r for r in tests if _training(r) == training]
-    lengths = _burst_lengths(tests, training, training[2])
+    lengths = _burst_lengths(tests, training, training[3])
     dead = sorted({r["test_eta"] for r in rows if r["test_mechanism"] == "dead"})
     if not lengths and not dead:
         return False
@@ -129,7 +137,7 @@ def figure(tests: list[dict], training: tuple, path: str) -> bool:
         values = per_seed(rows, key)
         for ax, mechanism, xs in ((row_axes[0], "burst", lengths), (row_axes[1], "dead", dead)):
             for method in methods:
-                test = [(mechanism, training[2], x) if mechanism == "burst" else (mechanism, x, None) for x in xs]
+                test = [(mechanism, training[3], x) if mechanism == "burst" else (mechanism, x, None) for x in xs]
                 points = [(x, values.get((*training, method, *t))) for x, t in zip(xs, test, strict=True)]
                 points = [(x, stats.interval(v)) for x, v in points if v]
                 if not points:
@@ -139,11 +147,12 @@ def figure(tests: list[dict], training: tuple, path: str) -> bool:
                 ax.fill_between(x, low, high, alpha=0.15)
             if mechanism == "burst":
                 ax.set_xscale("log")
-                ax.set_xlabel(f"test burst length L (η = {training[2]:g}; L = 1 is MCAR)")
+                ax.set_xlabel(f"test burst length L (η = {training[3]:g}; L = 1 is MCAR)")
             else:
                 ax.set_xlabel("test η, dead sensors (whole episode)")
             ax.set_ylabel(label)
-    task, mech, eta, sigma = training
+    task, mech, length, eta, sigma = training
+    mech = mech if length is None else f"{mech} L={length:g}"
     fig.suptitle(f"{task}: trained under {mech} η={eta:g} σ={sigma:g}; mean over seeds, bootstrap 95% band")
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
@@ -154,9 +163,10 @@ def figure(tests: list[dict], training: tuple, path: str) -> bool:
 
 def figure_name(training: tuple, trainings: list[tuple]) -> str:
     """``mismatch_<task>.png``, with the training setting in the name when a task has several."""
-    task, mech, eta, sigma = training
+    task, mech, length, eta, sigma = training
     if sum(t[0] == task for t in trainings) == 1:
         return f"mismatch_{task}.png"
+    mech = mech if length is None else f"{mech}{length:g}"
     return f"mismatch_{task}_{mech}_eta{eta:g}_sigma{sigma:g}.png"
 
 
@@ -171,7 +181,8 @@ def report_lines(found: list[dict]) -> list[str]:
         "|---|---|---|---|---|---|",
     ]
     for c in found:
-        trained = f"{c['train_mechanism']} η={c['train_eta']:g} σ={c['train_sigma']:g}"
+        train_length = "" if c.get("train_burst_length") is None else f" L={c['train_burst_length']:g}"
+        trained = f"{c['train_mechanism']}{train_length} η={c['train_eta']:g} σ={c['train_sigma']:g}"
         length = "" if c["test_burst_length"] is None else f" L={c['test_burst_length']:g}"
         tested = f"{c['test_mechanism']} η={c['test_eta']:g}{length}"
         diff = f"{c['difference']:+.4g} [{c['ci_low']:+.4g}, {c['ci_high']:+.4g}]"

@@ -276,6 +276,7 @@ def run_program(
             tests.append(
                 dict(task=config.env, method=config.method, eta=eta, sigma=sigma, seed=seed)
                 | dict(train_mechanism=config.mechanism, test_mechanism=test.mechanism)
+                | dict(train_burst_length=config.burst_length if config.mechanism == "burst" else None)
                 | dict(test_eta=eta if test.eta is None else test.eta)
                 | dict(test_sigma=sigma if test.sigma is None else test.sigma)
                 | dict(test_burst_length=test.burst_length)

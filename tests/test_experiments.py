@@ -421,6 +421,14 @@ def test_mismatch_claims_compare_bi_per_test_setting_and_its_drop_with_burst_len
     assert found[("bi > fa", "burst", 1.0, "reward")]["verdict"] == "undecided"  # equal: the interval is [0, 0]
     assert found[("bi < fa", "burst", 1.0, "imputation_mse")]["verdict"] == "holds"
     assert found[("bi > fa", "dead", None, "reward")]["difference"] == 0.0
+    assert all(c["train_burst_length"] is None for c in found.values())  # trained under mcar
+    # trained under bursts of two lengths: their claims stay apart, each naming its length
+    burst = [r | dict(train_mechanism="burst", train_burst_length=length) for length in (5.0, 20.0) for r in tests]
+    by_length = {
+        (c["train_burst_length"], c["claim"], c["test_burst_length"], c["metric"]) for c in mismatch.claims(burst)
+    }
+    assert (5.0, "bi degrades less than fa", 100.0, "reward drop L=1 to L=100") in by_length
+    assert (20.0, "bi degrades less than fa", 100.0, "reward drop L=1 to L=100") in by_length
     # through the report: the CSVs and the figure
     _write_program(tmp_path, "hopper", "bi", [_row("hopper", "bi", 0.3, 1.0, 0, 30.0)])
     program = json.loads((tmp_path / "hopper_bi.json").read_text())
