@@ -1,4 +1,6 @@
-"""Our PPO loss under ``preset=brax`` against Brax's own ``compute_ppo_loss``.
+"""Our PPO under ``preset=brax`` against Brax's own functions: the loss against
+``compute_ppo_loss``, and whole updates against one assembled from ``compute_ppo_loss``,
+``running_statistics.update`` and ``optax.adam`` as Brax's ``training_step`` runs them.
 
 One minibatch of sequences (random observations, actions, rewards, terminations and time
 limits inside them), the oracle's networks at random parameters, and Brax's PPO networks
@@ -13,10 +15,12 @@ same key on the same layout, and the loss is compared with the bonus off.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from brax.training import types as brax_types
 from brax.training.acme import running_statistics, specs
@@ -236,3 +240,157 @@ def test_entropy_estimate_equals_brax(config, setup):
     loc, log_std = logits[..., :A], policy.log_std_from_raw(logits[..., A:])
     ours = policy.entropy("tanh_gaussian", loc, log_std, key)
     np.testing.assert_allclose(ours, brax_entropy, rtol=1e-5, atol=1e-5)
+
+
+# ---- whole updates: the trainer's run() against one assembled from Brax's own functions ----
+
+UPDATE_KEYS = dict(
+    preset="brax",
+    env="inverted_pendulum",
+    method="ppo",
+    num_envs=4,
+    unroll_length=10,  # two 5-step sequences per env and update
+    num_minibatches=2,
+    update_epochs=2,
+    entropy_coef=0.0,  # its draws are laid out differently (see the module docstring)
+    eval_every=0,
+    log_every=1,
+    total_steps=120,  # 3 updates
+)
+
+
+def brax_update(config, brax_net, trainer, state, brax_params, brax_opt, brax_norm, optimizer):
+    """One update as Brax's ``training_step`` makes it, on the rollout the trainer makes from
+    ``state`` (the same function and keys): ``running_statistics.update`` on the batch's
+    observations, then ``update_epochs`` passes of ``num_minibatches`` Adam steps on
+    ``compute_ppo_loss``, each epoch's sequences shuffled by the trainer's permutation."""
+    from bippo_jax.rollout import rollout
+
+    _, k_rollout, k_epochs, _, _ = jax.random.split(state.key, 5)
+    num_chunks = config.unroll_length // config.seq_len
+    env_carry, t, _, _ = rollout(
+        trainer.env,
+        trainer.agent,
+        state.params,
+        state.norm,
+        state.setting,
+        state.env,
+        k_rollout,
+        num_chunks,
+        config.seq_len,
+    )
+
+    def sequences(x):  # [T, B, ...] -> [C·B, L, ...]
+        x = x.reshape((num_chunks, config.seq_len) + x.shape[1:])
+        x = jnp.swapaxes(x, 1, 2)
+        return x.reshape((-1, config.seq_len) + x.shape[3:])
+
+    flat = lambda x: x.reshape((config.unroll_length,) + x.shape[2:])  # noqa: E731  [C, L, B] -> [T, B]
+    obs = flat(t.raw_clean)
+    following = jnp.concatenate([obs[1:], env_carry.raw_clean[None]])  # s_{t+1}, after an auto-reset its start
+    old_logits = brax_net.policy_network.apply(brax_norm, brax_params.policy, obs)  # the rollout's policy
+    u = flat(t.action)
+    truncation = flat(t.truncation)
+    data = brax_types.Transition(
+        observation=sequences(obs),
+        action=sequences(jnp.tanh(u)),
+        reward=sequences(flat(t.env_reward)),
+        discount=sequences(1.0 - flat(t.termination)),
+        next_observation=sequences(following),
+        extras={
+            "state_extras": {"truncation": sequences(truncation)},
+            "policy_extras": {
+                "raw_action": sequences(u),
+                "log_prob": sequences(brax_net.parametric_action_distribution.log_prob(old_logits, u)),
+                "distribution_params": sequences(old_logits),
+            },
+        },
+    )
+    brax_norm = running_statistics.update(brax_norm, obs.reshape(-1, D_ENV))
+    grad = jax.grad(lambda p, mb, k: brax_loss(config, brax_net, p, brax_norm, mb, k)[0])
+    for epoch_key in jax.random.split(k_epochs, config.update_epochs):
+        k_permutation, k_minibatches = jax.random.split(epoch_key)
+        permutation = jax.random.permutation(k_permutation, config.num_sequences)
+        size = config.num_sequences // config.num_minibatches
+        for i, key in enumerate(jax.random.split(k_minibatches, config.num_minibatches)):
+            rows = permutation[i * size : (i + 1) * size]
+            minibatch = jax.tree.map(lambda x, rows=rows: x[rows], data)
+            updates, brax_opt = optimizer.update(grad(brax_params, minibatch, key), brax_opt, brax_params)
+            brax_params = optax.apply_updates(brax_params, updates)
+    return brax_params, brax_opt, brax_norm
+
+
+D_ENV = 4  # inverted_pendulum's observation
+
+
+def assert_same_steps(brax_params, ours, start, what):
+    """Per leaf, our parameter step equals Brax's: 99.9% of the entries within 1e-4 of the
+    leaf's largest step, every entry within 1e-2. The tail is Adam's: an entry whose gradient
+    is near zero moves by lr·m/(√v + ε), a ratio of two tiny numbers that float rounding of
+    the gradient (another order of summation) shifts by more than it shifts the gradient
+    (seen: ≤ 4 of 65,536 entries of a value kernel, up to 3.9e-3)."""
+    for (path, a), b, s0 in zip(
+        jax.tree_util.tree_leaves_with_path(brax_params), jax.tree.leaves(ours), jax.tree.leaves(start), strict=True
+    ):
+        name = f"{what} {jax.tree_util.keystr(path)}"
+        moved = float(jnp.abs(a - s0).max())
+        assert moved > 0, name
+        off = np.abs(np.asarray(b - a)) / moved
+        assert float(np.quantile(off, 0.999)) <= 1e-4, (name, float(np.quantile(off, 0.999)))
+        assert float(off.max()) <= 1e-2, (name, float(off.max()))
+
+
+def brax_setup(config):
+    from bippo_jax.train import make_trainer
+
+    trainer = make_trainer(config)
+    assert trainer.agent.obs_dim == D_ENV
+    brax_net = brax_networks.make_ppo_networks(
+        D_ENV,
+        trainer.agent.action_dim,
+        preprocess_observations_fn=running_statistics.normalize,
+        policy_hidden_layer_sizes=(config.hidden_size,) * config.policy_layers,
+        value_hidden_layer_sizes=(config.value_hidden_size,) * config.value_layers,
+        activation=jax.nn.swish,
+    )
+    optimizer = optax.adam(config.learning_rate, eps=config.adam_eps)  # Brax's optimizer, unclipped
+    state = trainer.init(jax.random.PRNGKey(0))
+    start = to_brax(state.params)
+    brax_state = (
+        start,
+        optimizer.init(start),
+        running_statistics.init_state(specs.Array((D_ENV,), jnp.dtype("float32"))),
+    )
+    update = jax.jit(functools.partial(brax_update, config, brax_net, trainer, optimizer=optimizer))
+    return trainer, state, start, brax_state, update
+
+
+@pytest.mark.slow
+def test_three_updates_equal_an_update_assembled_from_brax_functions():
+    """The oracle's trainer under ``preset=brax`` and Brax's update, from the same parameters
+    and rollouts: after one and after three chained updates, the same parameter step per
+    leaf and the same normalizer."""
+    from bippo_jax import normalization
+
+    config = make_config(UPDATE_KEYS)
+    trainer, state, start, brax_state, update = brax_setup(config)
+    step = jax.jit(lambda s: trainer.run(s, 1)[0])
+    for n in range(3):
+        brax_state = update(state, *brax_state)
+        state = step(state)
+        if n in (0, 2):
+            assert_same_steps(brax_state[0], to_brax(state.params), start, f"update {n + 1}")
+            np.testing.assert_allclose(state.norm.mean, brax_state[2].mean, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(normalization.std(state.norm), brax_state[2].std, rtol=1e-5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("change", [dict(normalize_before_update=False), dict(advantage_estimator="gae")])
+def test_the_update_comparison_has_teeth(change):
+    """One of Brax's choices undone in our trainer only: the steps no longer agree."""
+    config = make_config(UPDATE_KEYS)
+    trainer, state, start, brax_state, _ = brax_setup(dataclasses.replace(config, **change))
+    _, _, _, _, brax_step = brax_setup(config)
+    brax_params = brax_step(state, *brax_state)[0]
+    with pytest.raises(AssertionError):
+        assert_same_steps(brax_params, to_brax(trainer.run(state, 1)[0].params), start, str(change))
