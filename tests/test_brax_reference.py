@@ -236,3 +236,23 @@ def test_the_update_comparison_has_teeth(change):
     ours.state = ours._ours(ours.state)
     with pytest.raises(AssertionError):
         assert_same_steps(ours, str(change))
+
+
+def test_network_products_ask_for_the_precision_brax_asks_for(config, setup):
+    """On a GPU a float32 product runs as TF32 unless it asks for more: if ours and Brax's
+    asked differently, that alone could separate the programs there. Both ask for the
+    default in every product of the loss and its gradient (the belief filter, which asks
+    for HIGHEST, is not in the oracle)."""
+    from tests.jaxprs import equations
+
+    agent, params, brax_net, ours, brax_data, norm = setup
+    key = jax.random.PRNGKey(3)
+    our_jaxpr = jax.make_jaxpr(
+        jax.grad(lambda p: jnp.sum(minibatch_loss(agent, config, p, ours, jnp.zeros((D,)), key)[0]))
+    )
+    brax_jaxpr = jax.make_jaxpr(jax.grad(lambda p: brax_loss(config, brax_net, p, norm, brax_data, key)[0]))
+
+    def precisions(closed):
+        return {str(e.params["precision"]) for e in equations(closed.jaxpr) if e.primitive.name == "dot_general"}
+
+    assert precisions(our_jaxpr(params)) == precisions(brax_jaxpr(to_brax(params))) == {"None"}
