@@ -213,6 +213,10 @@ class ProtocolResult(NamedTuple):
     tests: tuple[EpisodeMetrics, ...] = ()
 
 
+# How the protocol scores each chunk's parameters: evaluation episodes, or training's own.
+SELECT_BY = ("evaluation", "training")
+
+
 def _keep_better(best: Snapshot, candidate: Snapshot) -> Snapshot:
     """The candidate if its evaluation beats the best so far (ties keep the earlier)."""
     better = candidate.eval_return > best.eval_return
@@ -262,6 +266,7 @@ def make_protocol(
     progress_fn: Callable[[dict[str, Any]], None] | None = None,
     sampled_episodes: int = 0,
     test_settings: Sequence[TestSetting] = (),
+    select_by: str = "evaluation",
 ) -> Protocol:
     """``Protocol.run(key, eta=None, sigma=None) -> ProtocolResult``, one jitted program.
 
@@ -277,6 +282,12 @@ def make_protocol(
     vmapped episode loop per mechanism, ``mcar``, ``burst`` and ``dead`` sharing one
     (``as_burst``); all from one key: common random numbers).
 
+    ``select_by="training"`` scores each chunk by its training episodes instead, the mean
+    over its updates of the ``episode_return`` metric (the last finished episodes' mean
+    return, corrupted as training sees them), as Baselines-style model selection by training
+    performance does: no evaluation episodes run during training at all, and
+    ``eval_returns`` holds these scores.
+
     The evaluation is unconditional rather than a ``lax.cond`` inside the update: under
     ``vmap`` (seeds, settings) a cond on the batched update counter becomes a select that
     would run the evaluation after every update.
@@ -290,6 +301,8 @@ def make_protocol(
         raise ConfigError(f"episodes={num_episodes!r}: must be a positive integer")
     if not isinstance(sampled_episodes, int) or isinstance(sampled_episodes, bool) or sampled_episodes < 0:
         raise ConfigError(f"sampled_episodes={sampled_episodes!r}: must be an integer >= 0 (0: none)")
+    if select_by not in SELECT_BY:
+        raise ConfigError(f"select_by={select_by!r} is unknown; allowed: {', '.join(SELECT_BY)}")
     for test in test_settings:
         check_test_setting(test)
     trainer = make_trainer(dataclasses.replace(config, eval_every=0), progress_fn)
@@ -308,17 +321,21 @@ def make_protocol(
         # last chunk fills `rest`: one compiled update (and evaluation) serves them all.
         num_active = jnp.minimum(every, config.num_updates - index * every) if rest else None
         state, metrics = trainer.run(carry.state, every, None, num_active)
-        score = evaluate(
-            env,
-            agent,
-            state.params,
-            state.norm,
-            state.setting,
-            key,
-            config.num_eval_envs,
-            config.episode_length,
-            config.deterministic_eval,
-        )
+        if select_by == "training":  # the chunk's active updates' training returns
+            active = jnp.arange(every) < (every if num_active is None else num_active)
+            score = jnp.sum(jnp.where(active, metrics["episode_return"], 0.0)) / jnp.sum(active)
+        else:
+            score = evaluate(
+                env,
+                agent,
+                state.params,
+                state.norm,
+                state.setting,
+                key,
+                config.num_eval_envs,
+                config.episode_length,
+                config.deterministic_eval,
+            )
         best = _keep_better(carry.best, Snapshot(state.params, state.norm, score, state.update))
         return ProtocolCarry(state, best), ChunkRecord(metrics, score, state.update)
 

@@ -206,6 +206,7 @@ def run_program(
     trained: Callable[[], None] = lambda: None,
     sampled_episodes: int = 0,
     test_settings: tuple = (),
+    select_by: str = "evaluation",
 ) -> bool:
     """Trains and evaluates one (task, method) grid, one chunk of ``eval_every`` updates at a
     time (``experiments.resumable``); ``turn()`` wraps the device work, ``timing_turn()``
@@ -228,13 +229,17 @@ def run_program(
     from experiments import resumable
 
     config = make_config(overrides)
-    protocol = make_protocol(config, num_episodes, sampled_episodes=sampled_episodes, test_settings=test_settings)
+    protocol = make_protocol(
+        config, num_episodes, sampled_episodes=sampled_episodes, test_settings=test_settings, select_by=select_by
+    )
     grid, (keys, etas, sigmas) = grid_inputs(config.seed, settings, num_seeds)
     identity = dict(name=name, overrides=overrides, settings=settings, num_seeds=num_seeds, num_episodes=num_episodes)
     if sampled_episodes:  # only then, so that states saved before the option still resume
         identity["sampled_episodes"] = sampled_episodes
     if test_settings:  # the same
         identity["tests"] = [list(t) for t in test_settings]
+    if select_by != "evaluation":  # the same
+        identity["select_by"] = select_by
     outcome = resumable.run_grid(
         protocol,
         keys,
@@ -410,6 +415,7 @@ def worker(args: argparse.Namespace) -> None:
             trained=trained,
             sampled_episodes=spec.get("sampled_episodes", 0),
             test_settings=tuple(TestSetting(*t) for t in spec.get("tests", [])),
+            select_by=spec.get("select_by", "evaluation"),
         )
     finally:  # a worker that failed must not keep the others' timings waiting
         trained()
@@ -465,6 +471,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--steps", type=int, default=None, help="env steps per run (default: the layout's, 2M)")
     parser.add_argument("--episodes", type=int, default=10, help="episodes the best parameters are executed for")
+    parser.add_argument(
+        "--select-by",
+        choices=("evaluation", "training"),
+        default="evaluation",
+        help="score each chunk's parameters by evaluation episodes (default) or by its training episodes' "
+        "returns, the paper's model selection by training performance: no evaluation episodes during training "
+        "(curves.csv then holds those training scores)",
+    )
     parser.add_argument(
         "--sampled-episodes",
         type=int,
@@ -623,6 +637,7 @@ def plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[dict
             )
             | ({"sampled_episodes": args.sampled_episodes} if args.sampled_episodes else {})
             | ({"tests": [list(t) for t in tests]} if tests else {})
+            | ({"select_by": args.select_by} if args.select_by != "evaluation" else {})
         )
     return specs
 

@@ -370,3 +370,22 @@ def test_model_check_predicts_from_the_belief_each_recorded_step_started_from(pr
     )
     np.testing.assert_allclose(prior_var[first], np.broadcast_to(initial_var, prior_var[first].shape), rtol=1e-5)
     assert (prior_var > 0).all()
+
+
+def test_selection_by_training_return_scores_each_chunk_by_its_training_episodes(config):
+    """``select_by="training"``: each chunk's score is the mean of its updates' episode_return
+    (the last chunk: its one active update), no evaluation runs, the best chunk is kept, and
+    training is the same as under evaluation."""
+    protocol = make_protocol(config, 1, select_by="training")
+    key = jax.random.PRNGKey(3)
+    out = jax.jit(protocol.run)(key, 0.5, 1.0)
+    returns = np.asarray(out.metrics["episode_return"])
+    expected = [returns[0:2].mean(), returns[2:4].mean(), returns[4]]
+    np.testing.assert_allclose(np.asarray(out.eval_returns), expected, rtol=1e-6)
+    assert len(set(np.round(expected, 4))) > 1  # the scores differ, so the choice means something
+    best = int(np.argmax(expected))
+    assert int(out.best.update) == int(out.eval_updates[best])
+    plain = make_train(dataclasses.replace(config, eval_every=0))(key, 0.5, 1.0)[1]
+    np.testing.assert_allclose(returns, np.asarray(plain["episode_return"]), rtol=1e-5)
+    with pytest.raises(ConfigError, match="select_by='best'"):
+        make_protocol(config, select_by="best")

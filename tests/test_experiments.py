@@ -130,9 +130,13 @@ def test_sweep_only_picks_programs_of_the_grid():
     grid = dict(
         tasks="ant,halfcheetah", methods="bmi,bi", etas="0,0.3", sigmas="1", seeds=1, episodes=1,
         sampled_episodes=0, no_clean=False, layout="tiny", steps=None, set=[], mechanism="mar", test=[],
+        select_by="evaluation",
     )  # fmt: skip
     specs = sweep.plan(parser, argparse.Namespace(**grid, only="ant_bmi,halfcheetah_bi"))
     assert [s["name"] for s in specs] == ["ant_bmi", "halfcheetah_bi"]
+    assert "select_by" not in specs[0]  # the default: specs (and saved states) as before the option
+    by_training = sweep.plan(parser, argparse.Namespace(**grid | dict(select_by="training"), only="ant_bmi"))
+    assert by_training[0]["select_by"] == "training"
     assert specs[1]["overrides"]["env"] == "halfcheetah" and specs[1]["overrides"]["method"] == "bi"
     assert len(sweep.plan(parser, argparse.Namespace(**grid, only=None))) == 4
     for bad in ("ant_ppo", "hopper_bi", ""):
