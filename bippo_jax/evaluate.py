@@ -406,6 +406,8 @@ class EpisodeTrace(NamedTuple):
     reward: jax.Array  # [T]
     alive: jax.Array  # [T] bool: the step belongs to the first episode
     inputs: Any  # the agent's StepInput [T, ...], normalized (for timing the agent alone)
+    body_pos: jax.Array  # [T, bodies, 3] world positions after the step (the renderer's input)
+    body_rot: jax.Array  # [T, bodies, 4] world orientations (quaternions) after the step
 
 
 def _record_episode(env, agent: Agent, params, norm, setting: Corruption, key, episode_length: int) -> EpisodeTrace:
@@ -425,6 +427,8 @@ def _record_episode(env, agent: Agent, params, norm, setting: Corruption, key, e
             mean = std = jnp.full_like(transition.raw_clean, jnp.nan)
         record = (transition.raw_clean, transition.raw_obs, transition.inp.mask, mean, std)
         record += (transition.env_reward, alive, transition.inp)
+        pose = carry.env_state.pipeline_state.x
+        record += (pose.pos, pose.rot)
         alive = alive & ~(transition.termination + transition.truncation > 0)
         return (carry, alive), jax.tree.map(lambda x: x[0], record)
 
@@ -572,6 +576,28 @@ def evaluate_run(
     return rows
 
 
+def render_run(run_dir: str, path: str, which: str, seed: int, seed_index: int, setting_row: dict) -> None:
+    """One deterministic episode of a saved run under ``setting_row``'s test setting (an
+    ``evaluate_run`` row): Brax's viewer page at ``path`` (.html) and the belief plot beside
+    it (.png), both from ``record_episode`` (``bippo_jax.render``)."""
+    from bippo_jax import render, run_io
+    from bippo_jax.envs import env_from_config
+    from bippo_jax.inference import load_run
+
+    run = load_run(run_dir, which, seed_index)
+    config = run.config
+    g = setting_row
+    setting = with_setting(run.setting, g["eta"], g["sigma"], g["mechanism"], g["burst_length"])
+    env = env_from_config(config)
+    trace = record_episode(
+        env, run.agent, run.params, run.norm, setting, jax.random.PRNGKey(seed), config.episode_length
+    )
+    run_io.write_atomic(path, render.episode_html(env, trace))
+    length = "" if g["burst_length"] is None else f" L={g['burst_length']:g}"
+    title = f"{config.env} {config.method}, tested under {g['mechanism']}{length} η={g['eta']:g} σ={g['sigma']:g}"
+    render.belief_figure(trace, path[: -len(".html")] + ".png", title)
+
+
 USAGE = """usage: python -m bippo_jax.evaluate RUN_DIR [key=value ...]
 
 Executes a trained run's policy (the mean action, or sampled) for `episodes` episodes
@@ -595,10 +621,14 @@ keys:
   timing=true       also measure seconds per episode (one env; agent+env and agent alone;
                     always with the mean action)
   out=FILE          where to write the JSON (default RUN_DIR/eval.json)
+  render=FILE.html  also draw one episode (the first test setting, seed's key): Brax's 3-D
+                    viewer page in FILE.html (its scripts load from the web) and the belief
+                    plot (true state, observations, missing steps, belief mean +-2 std) in
+                    FILE.png
 """
 
 _KEYS = ("which", "eta", "sigma", "mechanism", "burst_length", "episodes", "seed", "seed_index", "actions", "timing")
-_KEYS += ("out",)
+_KEYS += ("out", "render")
 ACTIONS = ("mean", "sampled")
 
 
@@ -643,6 +673,15 @@ def parse_args(argv: Sequence[str]) -> tuple[str, dict[str, Any]]:
         raise ConfigError(f"timing={timing!r}: expected true or false")
     kwargs["timing"] = timing in ("true", "1")
     kwargs["actions"] = overrides.get("actions", "mean")  # checked by evaluate_run, before it loads anything
+    kwargs["render"] = overrides.get("render")
+    if kwargs["render"] is not None:
+        if not kwargs["render"].endswith(".html"):
+            raise ConfigError(
+                f"render={kwargs['render']!r}: give a file name ending in .html (the plot goes beside it)"
+            )
+        folder = os.path.dirname(os.path.abspath(kwargs["render"]))
+        if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+            raise ConfigError(f"render={kwargs['render']!r}: the folder {folder!r} does not exist or is not writable")
     return run_dir, kwargs
 
 
@@ -673,8 +712,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         run_dir, kwargs = parse_args(argv)
         out = kwargs.pop("out") or os.path.join(run_dir, "eval.json")
+        render = kwargs.pop("render")
         checkpoint.find(run_dir, kwargs["which"])  # a missing checkpoint fails here, before compiling
         rows = evaluate_run(run_dir, **kwargs)
+        if render:
+            first = rows[0]
+            render_run(run_dir, render, kwargs["which"], kwargs["seed"], kwargs["seed_index"], first)
+            print(f"wrote {render} and {render[: -len('.html')]}.png")
         run_io.write_atomic(
             out,
             json.dumps(
@@ -682,7 +726,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 indent=2,
             ),
         )
-    except (ConfigError, checkpoint.CheckpointError, OSError) as e:
+    except (ConfigError, checkpoint.CheckpointError, OSError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(format_table(rows))

@@ -274,6 +274,30 @@ def test_evaluate_cli_executes_a_saved_run_under_test_settings(uninterrupted, tm
     assert sampled["imputation_mse_mean"] != corrupted["imputation_mse_mean"] and "episode_s" not in sampled
 
 
+def test_evaluate_cli_renders_one_episode_and_its_belief(uninterrupted, tmp_path, capsys):
+    """render=FILE.html: Brax's viewer page with one pose per step of the first episode, and
+    the belief plot beside it."""
+    import base64
+    import re
+    import zlib
+
+    from bippo_jax import evaluate
+
+    page = tmp_path / "episode.html"
+    args = ["eta=0.6", "sigma=0", "episodes=1", "timing=false", f"render={page}", f"out={tmp_path / 'e.json'}"]
+    assert evaluate.main([uninterrupted, *args]) == 0
+    assert f"wrote {page} and {tmp_path / 'episode'}.png" in capsys.readouterr().out
+    html = page.read_text()
+    assert "Brax visualizer" in html
+    # the system and its states, as Brax's viewer reads them (zlib-compressed JSON, base64)
+    blob = max(re.findall(r"[A-Za-z0-9+/=]{200,}", html), key=len)
+    scene = json.loads(zlib.decompress(base64.b64decode(blob)))
+    frames = scene["states"]["x"]
+    assert len(frames) == 20  # the spring run's 20-step episodes, each pose its own
+    assert {"pos", "rot"} <= set(frames[0]) and frames[0]["pos"] != frames[-1]["pos"]
+    assert (tmp_path / "episode.png").stat().st_size > 10_000
+
+
 def test_evaluate_cli_executes_under_other_mechanisms(uninterrupted, tmp_path):
     from bippo_jax import evaluate
 
@@ -307,6 +331,8 @@ def test_evaluate_cli_executes_under_other_mechanisms(uninterrupted, tmp_path):
         (["nope=1"], "unknown key(s) nope; allowed: which"),
         (["actions=noisy"], "actions='noisy': allowed: mean, sampled"),
         (["which=99"], "checkpoint '99' not found"),
+        (["render=episode.txt"], "render='episode.txt': give a file name ending in .html"),
+        (["render=/nonexistent/e.html"], "render='/nonexistent/e.html': the folder '/nonexistent' does not exist"),
     ],
 )
 def test_evaluate_cli_rejects_bad_input_before_compiling(uninterrupted, args, message, capsys):
