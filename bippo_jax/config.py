@@ -37,7 +37,7 @@ BACKENDS = ("auto", "mjx", "generalized", "positional", "spring")
 PRESETS = ("auto", "cpu", "paper", "gpu", "brax")
 POLICIES = ("gaussian", "tanh_gaussian")  # bippo_jax.policy.POLICIES (config imports no JAX)
 ACTIVATIONS = ("tanh", "swish")  # bippo_jax.networks.ACTIVATIONS
-REFILTER = ("minibatch", "epoch")
+REFILTER = ("minibatch", "epoch", "rollout")
 LR_SCHEDULES = ("constant", "linear")
 ACTOR_CRITIC_INITS = ("orthogonal", "lecun_uniform")  # bippo_jax.networks.INITS
 ADVANTAGE_ESTIMATORS = ("gae", "brax")  # bippo_jax.losses.gae's estimator=
@@ -155,8 +155,13 @@ class Config:
         state entering each step from it (the local approximation's ψ' is then the epoch's
         starting parameters). Either way each step's prediction, update and loss use the
         current parameters; ``epoch`` does the same filtering work in one batched pass
-        instead of num_minibatches sequential ones. ``dr``/``adr`` train through their
-        state and always unroll each minibatch's sequences.
+        instead of num_minibatches sequential ones. ``rollout``: no re-filtering at all;
+        the update reads the state the rollout carried into every step (ψ' = the rollout's
+        parameters, for every epoch), so each step's prediction and loss still use the
+        current parameters, batched over every step at once. Needs
+        normalize_before_update=false (the rollout's states are in its normalizer's units).
+        ``dr``/``adr`` train through their state and always unroll each minibatch's
+        sequences.
       model_epochs: 0 (the paper's Algorithm 1, the default; the ``gpu`` preset sets 1 for
         ``bi``): every gradient step minimizes the whole J,
         re-filtering its sequences with the current model. k ≥ 1: the update is split in
@@ -704,6 +709,12 @@ def validate(config: Config) -> None:
             f"(advantage_horizon={c.advantage_horizon}, i.e. {gae_window} steps) does not divide "
             f"seq_len={c.seq_len}; choose a seq_len that is a multiple of the window (Brax's Ant: "
             "seq_len=advantage_horizon=5), or recompute_advantages=epoch"
+        )
+    if c.refilter == "rollout" and c.normalize_before_update:
+        raise ConfigError(
+            "refilter='rollout' reads the states the rollout carried, in the rollout's normalizer units, but "
+            "normalize_before_update=true moves the update to new units; set normalize_before_update=false "
+            "or refilter=epoch"
         )
     if c.model_epochs:
         # Each conflict named with the value that removes it.

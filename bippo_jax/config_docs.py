@@ -122,7 +122,9 @@ MEANINGS: dict[str, str] = {
         "`minibatch`, each minibatch re-filters its own sequences from their stored starts; `epoch`, the "
         "whole batch once per epoch, and its minibatches read the state entering each step from that pass"
         " (ψ' of the local approximation = the epoch's starting parameters). Same filtering work, one "
-        "batched pass instead of `num_minibatches` sequential ones; `dr`/`adr` always unroll"
+        "batched pass instead of `num_minibatches` sequential ones; `rollout`, none: the update reads the "
+        "states the rollout carried into each step (ψ' = the rollout's parameters; needs "
+        "normalize_before_update=false); `dr`/`adr` always unroll"
     ),
     "total_steps": "env steps per seed (whole updates, at least one)",
     "num_envs": "parallel environments per seed",

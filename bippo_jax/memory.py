@@ -58,7 +58,8 @@ def estimate(config: Config, num_devices: int = 1) -> Estimate:
     state = jax.eval_shape(trainer.init, key)
 
     def one_step(s, key):
-        _, (transition, _) = env_step(trainer.env, trainer.agent, s.params, s.norm, s.setting, s.env, key)
+        kept = dict(keep_policy_input=config.model_epochs > 0, keep_state_before=config.refilter == "rollout")
+        _, (transition, _) = env_step(trainer.env, trainer.agent, s.params, s.norm, s.setting, s.env, key, **kept)
         return transition
 
     transition = jax.eval_shape(one_step, state, key)

@@ -65,6 +65,9 @@ class Transition(NamedTuple):
     # (state, extra) the actor-critic acted on, when kept (``model_epochs`` > 0: the update's
     # actor-critic phase learns on them with the model held fixed); else None
     policy_input: tuple[jax.Array, jax.Array] | None = None
+    # the imputer state entering the step, when kept (``refilter=rollout``: the update's
+    # model loss reads the rollout's own beliefs instead of re-filtering); else None
+    state_before: Any = None
 
 
 class EpisodeStats(NamedTuple):
@@ -149,13 +152,15 @@ def env_step(
     key,
     deterministic: bool | jax.Array = False,
     keep_policy_input: bool = False,
+    keep_state_before: bool = False,
 ):
     """One agent step in every environment. Returns (carry, (Transition [B], EpisodeStats)).
 
     ``deterministic`` acts with the policy mean (evaluation) instead of sampling; a traced
     boolean (e.g. vmapped over both modes, so one compiled episode loop serves them) selects
     between the two, drawing the sample from the same key either way.
-    ``keep_policy_input`` stores the actor-critic's input in the transition.
+    ``keep_policy_input`` stores the actor-critic's input in the transition,
+    ``keep_state_before`` the imputer state entering the step.
     """
     k_action, k_obs, k_agent = jax.random.split(key, 3)
     inp, agent_state, out = act(agent, params, norm, setting, carry, k_agent)
@@ -196,6 +201,7 @@ def env_step(
         truncation=truncation,
         imputation_sq_error=jnp.mean((out.imputation.imputed - inp.clean_obs) ** 2, axis=-1),
         policy_input=(out.imputation.state, out.imputation.extra) if keep_policy_input else None,
+        state_before=carry.agent_state if keep_state_before else None,
     )
     new_carry = EnvCarry(
         env_state=env_state,
@@ -222,17 +228,24 @@ def rollout(
     num_chunks: int,
     seq_len: int,
     keep_policy_input: bool = False,
+    keep_state_before: bool = False,
 ):
     """num_chunks × seq_len agent steps; records the agent state at each chunk's start
-    (and with ``keep_policy_input`` the actor-critic's input at every step).
+    (and with ``keep_policy_input`` the actor-critic's input at every step, with
+    ``keep_state_before`` the imputer state entering every step).
 
     Returns (carry, transitions [C, L, B, ...], start_states [C, B, ...], EpisodeStats summed).
     """
 
+    keep = dict(keep_policy_input=keep_policy_input, keep_state_before=keep_state_before)
+
+    def step(c, k):
+        return env_step(env, agent, params, norm, setting, c, k, **keep)
+
     def chunk(carry, chunk_key):
         start_state = carry.agent_state
         carry, (transitions, stats) = jax.lax.scan(
-            lambda c, k: env_step(env, agent, params, norm, setting, c, k, keep_policy_input=keep_policy_input),
+            step,
             carry,
             jax.random.split(chunk_key, seq_len),
         )

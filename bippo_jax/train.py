@@ -419,6 +419,8 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
     observes_clean = agent.imputer.observes_clean
     # An LSTM trains through its state, so its sequences are always unrolled whole.
     refilter_per_epoch = config.refilter == "epoch" and not agent.imputer.trains_through_state
+    # refilter=rollout: the update reads the states the rollout carried into every step
+    reads_rollout_states = config.refilter == "rollout" and not agent.imputer.trains_through_state
     loss_fn = functools.partial(minibatch_loss, agent, config)
     # model_epochs > 0: the update's two phases, each on its own part of the parameters with
     # its own Adam state. Methods whose imputer has no parameters (no model) skip the second.
@@ -534,6 +536,7 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             num_chunks,
             config.seq_len,
             keep_policy_input=separate,
+            keep_state_before=reads_rollout_states,
         )
         env_carry, transitions = split_envs(env_carry), split_envs(transitions, axis=2)
         start_states = split_envs(start_states, axis=1)
@@ -640,6 +643,19 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
                 batch = batch._replace(next_inp=following(transitions.inp, pending))
         if separate and config.normalize_before_update:
             batch = policy_inputs_in_update_units(batch)
+        if reads_rollout_states:
+            # The states the rollout carried into each step: what refiltering with the rollout's
+            # parameters would give (validate keeps their units, normalize_before_update=false),
+            # and, for minibatch GAE, the state entering the step after each sequence.
+            step_states = batch.transitions.state_before
+            if batch.next_inp is not None:
+                after = jax.tree.map(
+                    lambda x, p: jnp.concatenate([x[1:, 0], p[None]]).reshape((num_sequences,) + p.shape[1:]),
+                    transitions.state_before,
+                    env_carry.agent_state,
+                )
+                step_states = jax.tree.map(lambda x, a: jnp.concatenate([x, a[:, None]], axis=1), step_states, after)
+            batch = batch._replace(step_states=step_states, transitions=batch.transitions._replace(state_before=None))
         assert batch.advantages.shape == (num_sequences, config.seq_len), batch.advantages.shape
 
         def refiltered(params, batch: Batch, noise_var) -> Batch:

@@ -12,6 +12,9 @@ stored belief and lines each step up with its own inputs after the shuffle); wit
 minibatches the later ones see beliefs from earlier parameters, so the runs must differ, a
 little.
 
+``refilter=rollout``: no re-filtering, the states the rollout carried; with one gradient
+step per update they are that step's own, so it must train as re-filtering does.
+
 ``recompute_advantages=minibatch`` (GAE inside every minibatch, as Brax's PPO) and
 ``normalize_before_update`` (Brax's order of normalizer and update) are checked further down.
 """
@@ -97,9 +100,24 @@ def test_refilter_per_epoch(minibatches):
         np.testing.assert_allclose(per_epoch["model_nll"][0], base["model_nll"][0], rtol=0.05)
 
 
-def test_refilter_rejects_unknown_values():
-    with pytest.raises(ConfigError, match="refilter='update' is unknown; allowed: minibatch, epoch"):
+def test_refilter_from_the_rollout():
+    """``refilter=rollout`` reads the states the rollout carried (ψ' = the rollout's
+    parameters): with one gradient step per update those are the step's own beliefs, so it
+    trains as re-filtering does; with later steps it departs, a little."""
+    assert_same_training(run(**ONE_STEP, refilter="rollout"), run(**ONE_STEP))
+    state, rollout = run(update_epochs=2, refilter="rollout")
+    for name in LOSSES:
+        assert np.all(np.isfinite(rollout[name])), name
+    _, per_epoch = run(update_epochs=2, refilter="epoch")
+    assert not np.allclose(rollout["model_nll"], per_epoch["model_nll"], rtol=1e-6, atol=0)
+    np.testing.assert_allclose(rollout["model_nll"][0], per_epoch["model_nll"][0], rtol=0.05)
+
+
+def test_refilter_rejects_unknown_values_and_rollout_states_in_other_units():
+    with pytest.raises(ConfigError, match="refilter='update' is unknown; allowed: minibatch, epoch, rollout"):
         make_config({"refilter": "update"})
+    with pytest.raises(ConfigError, match="refilter='rollout' reads the states the rollout carried"):
+        make_config({"refilter": "rollout", "normalize_before_update": True})
 
 
 # ---- recompute_advantages=minibatch: GAE inside each minibatch, as Brax's PPO ----------
@@ -143,7 +161,7 @@ def test_sequence_advantages_equal_gae_over_the_rollout():
         np.testing.assert_allclose(targets, to_sequences(np.asarray(ref_tgt)), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("refilter", ["minibatch", "epoch"])
+@pytest.mark.parametrize("refilter", ["minibatch", "epoch", "rollout"])
 def test_advantages_per_minibatch(refilter):
     """With one gradient step per update the minibatch's V is the rollout's, so recomputing
     GAE inside it must train exactly as GAE on the rollout: this checks each sequence's

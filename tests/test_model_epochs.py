@@ -92,6 +92,19 @@ def test_model_phase_trains_the_model_as_the_joint_update():
         assert np.all(np.isfinite(split_metrics[name])), name
 
 
+def test_the_model_phase_reads_the_rollout_states_as_one_epoch_refiltered():
+    """``refilter=rollout`` with one model epoch: the actor-critic phase leaves the model
+    alone, so the epoch's re-filtering would compute the rollout's own beliefs: both train alike."""
+    layout = dict(total_steps=2 * 16 * 32, update_epochs=2, model_epochs=1, num_minibatches=4)
+    (epoch, epoch_metrics), (rollout, rollout_metrics) = (
+        run(**layout, refilter="epoch"),
+        run(**layout, refilter="rollout"),
+    )
+    for name in LOSSES:
+        assert_close(rollout_metrics[name], epoch_metrics[name], err_msg=name)
+    assert_close(rollout.params, epoch.params)
+
+
 @pytest.mark.parametrize(
     "overrides, named",
     [
