@@ -222,8 +222,7 @@ def actor_critic_loss(agent: Agent, config: Config, params, batch: Batch, noise_
     step further, on the policy input after each sequence, for GAE from its own V."""
     policy_input = batch.transitions.policy_input
     if batch.next_policy_input is not None:
-        extend = lambda x, nxt: jnp.concatenate([x, nxt[:, None]], axis=1)  # noqa: E731
-        policy_input = jax.tree.map(extend, policy_input, batch.next_policy_input)
+        policy_input = with_next_step(policy_input, batch.next_policy_input)
     out = act_on_stored(agent, params, policy_input)
     advantages, targets = batch.advantages, batch.targets
     if batch.next_policy_input is not None:
@@ -252,8 +251,12 @@ def update_inputs(batch: Batch):
     and with ``recompute_advantages=minibatch`` the step after the sequence as well."""
     if batch.next_inp is None:
         return batch.transitions.inp
-    extend = lambda x, nxt: jnp.concatenate([x, nxt[:, None]], axis=1)  # noqa: E731
-    return jax.tree.map(extend, batch.transitions.inp, batch.next_inp)
+    return with_next_step(batch.transitions.inp, batch.next_inp)
+
+
+def with_next_step(sequences, following):
+    """[N, L, ...] sequences and the step after each [N, ...] -> [N, L + 1, ...]."""
+    return jax.tree.map(lambda x, nxt: jnp.concatenate([x, nxt[:, None]], axis=1), sequences, following)
 
 
 def sequence_advantages(config: Config, batch: Batch, values: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -621,16 +624,17 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             advantages=_to_sequences(chunked(advantages)),
             targets=_to_sequences(chunked(targets)),
         )
-        if config.recompute_advantages == "minibatch":
-            # The input after each sequence: the next sequence's first, or after the last
-            # chunk the pending observation (the same input bootstrap_value acts on).
-            def following(stored, pending):  # stored [C, L, B, ...], pending [B, ...] -> [C·B, ...]
-                return jax.tree.map(
-                    lambda x, p: jnp.concatenate([x[1:, 0], p[None]]).reshape((num_sequences,) + p.shape[1:]),
-                    stored,
-                    pending,
-                )
 
+        def following(stored, pending):  # stored [C, L, B, ...], pending [B, ...] -> [C·B, ...]
+            """What comes after each sequence: the next sequence's first step, or after the
+            last chunk the pending one (the input bootstrap_value acts on, or its state)."""
+            return jax.tree.map(
+                lambda x, p: jnp.concatenate([x[1:, 0], p[None]]).reshape((num_sequences,) + p.shape[1:]),
+                stored,
+                pending,
+            )
+
+        if config.recompute_advantages == "minibatch":
             batch = batch._replace(rewards=_to_sequences(chunked(rewards)))
             if separate and not config.normalize_before_update:
                 # The actor-critic phase acts on stored policy inputs: the pending one is the
@@ -649,12 +653,8 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
             # and, for minibatch GAE, the state entering the step after each sequence.
             step_states = batch.transitions.state_before
             if batch.next_inp is not None:
-                after = jax.tree.map(
-                    lambda x, p: jnp.concatenate([x[1:, 0], p[None]]).reshape((num_sequences,) + p.shape[1:]),
-                    transitions.state_before,
-                    env_carry.agent_state,
-                )
-                step_states = jax.tree.map(lambda x, a: jnp.concatenate([x, a[:, None]], axis=1), step_states, after)
+                after = following(transitions.state_before, env_carry.agent_state)
+                step_states = with_next_step(step_states, after)
             batch = batch._replace(step_states=step_states, transitions=batch.transitions._replace(state_before=None))
         assert batch.advantages.shape == (num_sequences, config.seq_len), batch.advantages.shape
 
