@@ -58,7 +58,9 @@ def estimate(config: Config, num_devices: int = 1) -> Estimate:
     state = jax.eval_shape(trainer.init, key)
 
     def one_step(s, key):
-        kept = dict(keep_policy_input=config.model_epochs > 0, keep_state_before=config.refilter == "rollout")
+        # what the trainer's rollout keeps (make_trainer: ``separate``, ``reads_rollout_states``)
+        reads_states = config.refilter == "rollout" and not trainer.agent.imputer.trains_through_state
+        kept = dict(keep_policy_input=config.model_epochs > 0, keep_state_before=reads_states)
         _, (transition, _) = env_step(trainer.env, trainer.agent, s.params, s.norm, s.setting, s.env, key, **kept)
         return transition
 
