@@ -103,8 +103,6 @@ def rollout_as_brax_data(config: Config, trainer, state, brax_net, brax_params, 
     ``Transition`` of [sequences, seq_len] with the behaviour log-probabilities of Brax's
     policy at ``brax_params`` and ``brax_norm`` (the rollout's normalizer); and the raw
     observations [T·B, D] the normalizer learns from."""
-    from brax.training import types as brax_types
-
     from bippo_jax.rollout import rollout
 
     _, k_rollout, _, _, _ = jax.random.split(state.key, 5)
@@ -124,22 +122,32 @@ def rollout_as_brax_data(config: Config, trainer, state, brax_net, brax_params, 
     following = jnp.concatenate([obs[1:], env_carry.raw_clean[None]])  # s_{t+1}: after an auto-reset, the start
     old_logits = brax_net.policy_network.apply(brax_norm, brax_params.policy, obs)
     u = flat(t.action)
-    data = brax_types.Transition(
-        observation=sequences(obs),
-        action=sequences(jnp.tanh(u)),
-        reward=sequences(flat(t.env_reward)),
-        discount=sequences(1.0 - flat(t.termination)),
-        next_observation=sequences(following),
+    steps = brax_transition(
+        brax_net, old_logits, obs, following, u, flat(t.env_reward), flat(t.termination), flat(t.truncation)
+    )
+    return jax.tree.map(sequences, steps), obs.reshape(-1, obs.shape[-1])
+
+
+def brax_transition(brax_net, logits, obs, next_obs, raw_action, reward, termination, truncation):
+    """Steps as Brax's ``Transition`` with the extras ``compute_ppo_loss`` reads; the
+    behaviour log-probabilities are Brax's, of ``raw_action`` under the policy ``logits``."""
+    from brax.training import types as brax_types
+
+    return brax_types.Transition(
+        observation=obs,
+        action=jnp.tanh(raw_action),
+        reward=reward,
+        discount=1.0 - termination,
+        next_observation=next_obs,
         extras={
-            "state_extras": {"truncation": sequences(flat(t.truncation))},
+            "state_extras": {"truncation": truncation},
             "policy_extras": {
-                "raw_action": sequences(u),
-                "log_prob": sequences(brax_net.parametric_action_distribution.log_prob(old_logits, u)),
-                "distribution_params": sequences(old_logits),
+                "raw_action": raw_action,
+                "log_prob": brax_net.parametric_action_distribution.log_prob(logits, raw_action),
+                "distribution_params": logits,
             },
         },
     )
-    return data, obs.reshape(-1, obs.shape[-1])
 
 
 def brax_update(config: Config, brax_net, trainer, optimizer, state, brax_params, brax_opt, brax_norm):

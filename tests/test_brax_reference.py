@@ -20,10 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from brax.training import types as brax_types
 from brax.training.acme import running_statistics, specs
 
-from benchmarks.brax_parity import Parity, brax_loss, brax_network, from_brax, to_brax
+from benchmarks.brax_parity import Parity, brax_loss, brax_network, brax_transition, from_brax, to_brax
 from bippo_jax import policy
 from bippo_jax.config import make_config
 from bippo_jax.methods import StepInput
@@ -57,20 +56,8 @@ def data(config, agent, old_params, brax_net, seed=0):
     norm = running_statistics.init_state(specs.Array((D,), jnp.dtype("float32")))  # mean 0, std 1: identity
 
     old_logits = brax_net.policy_network.apply(norm, to_brax(old_params).policy, obs[:, :L])
-    brax_data = brax_types.Transition(
-        observation=obs[:, :L],
-        action=jnp.tanh(raw_action),
-        reward=reward,
-        discount=1.0 - termination,
-        next_observation=obs[:, 1:],
-        extras={
-            "state_extras": {"truncation": truncation},
-            "policy_extras": {
-                "raw_action": raw_action,
-                "log_prob": brax_net.parametric_action_distribution.log_prob(old_logits, raw_action),
-                "distribution_params": old_logits,
-            },
-        },
+    brax_data = brax_transition(
+        brax_net, old_logits, obs[:, :L], obs[:, 1:], raw_action, reward, termination, truncation
     )
 
     def step_input(o):
