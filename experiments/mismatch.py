@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import os
 from collections import defaultdict
+from typing import NamedTuple
 
 import numpy as np
 
@@ -37,11 +38,23 @@ METRICS = (
 )
 
 
-def _training(row: dict) -> tuple:
-    """(task, train mechanism, its burst length or None, train η, σ); tests.csv files written
-    before the train_burst_length column read None."""
+class Training(NamedTuple):
+    """The setting a run trained under (tests.csv's task, train_* columns, eta and sigma)."""
+
+    task: str
+    mechanism: str
+    burst_length: float | None
+    eta: float
+    sigma: float
+
+
+def _training(row: dict) -> Training:
+    """A tests.csv row's training setting; files written before the train_burst_length column
+    read None."""
     length = row.get("train_burst_length")
-    return row["task"], row["train_mechanism"], None if length in (None, "") else length, row["eta"], row["sigma"]
+    return Training(
+        row["task"], row["train_mechanism"], None if length in (None, "") else length, row["eta"], row["sigma"]
+    )
 
 
 def per_seed(tests: list[dict], key: str) -> dict[tuple, list[float]]:
@@ -58,7 +71,7 @@ def _order(item) -> tuple:
     return tuple((0, "", -1.0) if v is None else (1, v, 0.0) if isinstance(v, str) else (1, "", v) for v in item[0])
 
 
-def _burst_lengths(tests: list[dict], training: tuple, eta: float) -> list[float]:
+def _burst_lengths(tests: list[dict], training: Training, eta: float) -> list[float]:
     return sorted(
         {
             r["test_burst_length"]
@@ -68,7 +81,7 @@ def _burst_lengths(tests: list[dict], training: tuple, eta: float) -> list[float
     )
 
 
-def _training_columns(training: tuple) -> dict:
+def _training_columns(training: Training) -> dict:
     task, mech, length, eta, sigma = training
     return dict(task=task, train_mechanism=mech, train_burst_length=length, train_eta=eta, train_sigma=sigma)
 
@@ -87,21 +100,21 @@ def claims(tests: list[dict]) -> list[dict]:
             verdict = stats.verdict(*sorted((sign * low, sign * high)))  # positive = the claim's direction
             claim = f"bi {'>' if sign > 0 else '<'} {method}"
             out.append(
-                _training_columns(training)
+                _training_columns(Training(*training))
                 | dict(claim=claim, metric=metric)
                 | dict(test_mechanism=test_mech, test_eta=test_eta, test_burst_length=length)
                 | dict(difference=diff, ci_low=low, ci_high=high, verdict=verdict)
             )
     values = per_seed(tests, "reward_mean")
     for training in sorted({_training(r) for r in tests}, key=str):
-        lengths = _burst_lengths(tests, training, training[3])
+        lengths = _burst_lengths(tests, training, training.eta)
         if len(lengths) < 2:
             continue
         short, long = lengths[0], lengths[-1]
 
         def drop(method, short=short, long=long, training=training):  # per seed: reward(short) − reward(long)
-            a = values.get((*training, method, "burst", training[3], short), [])
-            b = values.get((*training, method, "burst", training[3], long), [])
+            a = values.get((*training, method, "burst", training.eta, short), [])
+            b = values.get((*training, method, "burst", training.eta, long), [])
             return np.asarray(a) - np.asarray(b) if len(a) == len(b) and a else None
 
         ours = drop("bi")
@@ -113,13 +126,13 @@ def claims(tests: list[dict]) -> list[dict]:
             out.append(
                 _training_columns(training)
                 | dict(claim=f"bi degrades less than {method}", metric=f"reward drop L={short:g} to L={long:g}")
-                | dict(test_mechanism="burst", test_eta=training[3], test_burst_length=long)
+                | dict(test_mechanism="burst", test_eta=training.eta, test_burst_length=long)
                 | dict(difference=diff, ci_low=low, ci_high=high, verdict=verdict)
             )
     return out
 
 
-def figure(tests: list[dict], training: tuple, path: str) -> bool:
+def figure(tests: list[dict], training: Training, path: str) -> bool:
     """Reward and imputation MSE against L (burst, at the training η) and against η (dead)."""
     import matplotlib
 
@@ -127,7 +140,7 @@ def figure(tests: list[dict], training: tuple, path: str) -> bool:
     import matplotlib.pyplot as plt
 
     rows = [r for r in tests if _training(r) == training]
-    lengths = _burst_lengths(tests, training, training[3])
+    lengths = _burst_lengths(tests, training, training.eta)
     dead = sorted({r["test_eta"] for r in rows if r["test_mechanism"] == "dead"})
     if not lengths and not dead:
         return False
@@ -137,7 +150,7 @@ def figure(tests: list[dict], training: tuple, path: str) -> bool:
         values = per_seed(rows, key)
         for ax, mechanism, xs in ((row_axes[0], "burst", lengths), (row_axes[1], "dead", dead)):
             for method in methods:
-                test = [(mechanism, training[3], x) if mechanism == "burst" else (mechanism, x, None) for x in xs]
+                test = [(mechanism, training.eta, x) if mechanism == "burst" else (mechanism, x, None) for x in xs]
                 points = [(x, values.get((*training, method, *t))) for x, t in zip(xs, test, strict=True)]
                 points = [(x, stats.interval(v)) for x, v in points if v]
                 if not points:
@@ -147,7 +160,7 @@ def figure(tests: list[dict], training: tuple, path: str) -> bool:
                 ax.fill_between(x, low, high, alpha=0.15)
             if mechanism == "burst":
                 ax.set_xscale("log")
-                ax.set_xlabel(f"test burst length L (η = {training[3]:g}; L = 1 is MCAR)")
+                ax.set_xlabel(f"test burst length L (η = {training.eta:g}; L = 1 is MCAR)")
             else:
                 ax.set_xlabel("test η, dead sensors (whole episode)")
             ax.set_ylabel(label)
@@ -161,7 +174,7 @@ def figure(tests: list[dict], training: tuple, path: str) -> bool:
     return True
 
 
-def figure_name(training: tuple, trainings: list[tuple]) -> str:
+def figure_name(training: Training, trainings: list[Training]) -> str:
     """``mismatch_<task>.png``, with the training setting in the name when a task has several."""
     task, mech, length, eta, sigma = training
     if sum(t[0] == task for t in trainings) == 1:
