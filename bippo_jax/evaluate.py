@@ -576,10 +576,10 @@ def evaluate_run(
     return rows
 
 
-def render_run(run_dir: str, path: str, which: str, seed: int, seed_index: int, setting_row: dict) -> None:
+def render_run(run_dir: str, path: str, which: str, seed: int, seed_index: int, setting_row: dict) -> str:
     """One deterministic episode of a saved run under ``setting_row``'s test setting (an
     ``evaluate_run`` row): Brax's viewer page at ``path`` (.html) and the belief plot beside
-    it (.png), both from ``record_episode`` (``bippo_jax.render``)."""
+    it (.png), both from ``record_episode`` (``bippo_jax.render``). Returns the plot's path."""
     from bippo_jax import render, run_io
     from bippo_jax.envs import env_from_config
     from bippo_jax.inference import load_run
@@ -595,7 +595,9 @@ def render_run(run_dir: str, path: str, which: str, seed: int, seed_index: int, 
     run_io.write_atomic(path, render.episode_html(env, trace))
     length = "" if g["burst_length"] is None else f" L={g['burst_length']:g}"
     title = f"{config.env} {config.method}, tested under {g['mechanism']}{length} η={g['eta']:g} σ={g['sigma']:g}"
-    render.belief_figure(trace, path[: -len(".html")] + ".png", title)
+    plot = path[: -len(".html")] + ".png"
+    render.belief_figure(trace, plot, title)
+    return plot
 
 
 USAGE = """usage: python -m bippo_jax.evaluate RUN_DIR [key=value ...]
@@ -716,9 +718,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         checkpoint.find(run_dir, kwargs["which"])  # a missing checkpoint fails here, before compiling
         rows = evaluate_run(run_dir, **kwargs)
         if render:
-            first = rows[0]
-            render_run(run_dir, render, kwargs["which"], kwargs["seed"], kwargs["seed_index"], first)
-            print(f"wrote {render} and {render[: -len('.html')]}.png")
+            plot = render_run(run_dir, render, kwargs["which"], kwargs["seed"], kwargs["seed_index"], rows[0])
+            print(f"wrote {render} and {plot}")
         run_io.write_atomic(
             out,
             json.dumps(
