@@ -81,23 +81,27 @@ def start_state(agent: Agent, params, seed=1):
     return jax.tree.map(lambda x: x[-1], before) if jax.tree.leaves(state) else state
 
 
+def assert_same_values_and_gradients(reference, run, agent: Agent, params, start, inputs: StepInput):
+    """``run`` gives ``reference``'s outputs (and final state) and the same gradient of a loss
+    on them, leaf by leaf; the reference's gradient is not zero."""
+    expected = jax.jit(reference)(params, start, inputs, NOISE_VAR)
+    got = jax.jit(run)(params, start, inputs, NOISE_VAR)
+    for a, b in zip(jax.tree.leaves(expected), jax.tree.leaves(got), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6 * float(jnp.abs(a).max(initial=0.0)) + 1e-7)
+    grad_ref = jax.jit(jax.grad(loss_of(reference, agent, inputs)))(params, start)
+    grad = jax.jit(jax.grad(loss_of(run, agent, inputs)))(params, start)
+    assert sum(float(jnp.abs(g).sum()) for g in jax.tree.leaves(grad_ref)) > 0
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(grad_ref), jax.tree.leaves(grad), strict=True):
+        # float32 sums in another order: an absolute tolerance at the leaf's own scale
+        scale = float(jnp.abs(a).max(initial=0.0))
+        np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5 * scale + 1e-7, err_msg=jax.tree_util.keystr(path))
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_replay_matches_unroll_in_values_and_gradients(method):
     agent = make(method)
     params = perturbed(agent.init(jax.random.PRNGKey(0)))
-    start = start_state(agent, params)
-    inputs = sequence()
-    last_u, out_u = jax.jit(agent.unroll)(params, start, inputs, NOISE_VAR)
-    last_r, out_r = jax.jit(agent.replay)(params, start, inputs, NOISE_VAR)
-    for a, b in zip(jax.tree.leaves((last_u, out_u)), jax.tree.leaves((last_r, out_r)), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6 * float(jnp.abs(a).max(initial=0.0)) + 1e-7)
-    grad_u = jax.jit(jax.grad(loss_of(agent.unroll, agent, inputs)))(params, start)
-    grad_r = jax.jit(jax.grad(loss_of(agent.replay, agent, inputs)))(params, start)
-    assert sum(float(jnp.abs(g).sum()) for g in jax.tree.leaves(grad_u)) > 0
-    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(grad_u), jax.tree.leaves(grad_r), strict=True):
-        # float32 sums in another order: an absolute tolerance at the leaf's own scale
-        scale = float(jnp.abs(a).max(initial=0.0))
-        np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5 * scale + 1e-7, err_msg=jax.tree_util.keystr(path))
+    assert_same_values_and_gradients(agent.unroll, agent.replay, agent, params, start_state(agent, params), sequence())
 
 
 def step_by_step(agent: Agent):
@@ -120,21 +124,9 @@ def test_unroll_matches_acting_step_by_step(method):
     agent = make(method)
     params = perturbed(agent.init(jax.random.PRNGKey(0)))
     start = start_state(agent, params)
-    inputs = sequence()
-    reference = step_by_step(agent)
-    grad_ref = jax.jit(jax.grad(loss_of(reference, agent, inputs)))(params, start)
     for unroll in (1, True):
         run = lambda p, s, x, v, unroll=unroll: agent.unroll(p, s, x, v, unroll=unroll)  # noqa: E731
-        for a, b in zip(
-            jax.tree.leaves(jax.jit(reference)(params, start, inputs, NOISE_VAR)),
-            jax.tree.leaves(jax.jit(run)(params, start, inputs, NOISE_VAR)),
-            strict=True,
-        ):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6 * float(jnp.abs(a).max(initial=0.0)) + 1e-7)
-        grad = jax.jit(jax.grad(loss_of(run, agent, inputs)))(params, start)
-        for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(grad_ref), jax.tree.leaves(grad), strict=True):
-            scale = float(jnp.abs(a).max(initial=0.0))
-            np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5 * scale + 1e-7, err_msg=jax.tree_util.keystr(path))
+        assert_same_values_and_gradients(step_by_step(agent), run, agent, params, start, sequence())
 
 
 def test_replay_in_parallel_would_be_wrong_for_a_state_trained_through_time():
