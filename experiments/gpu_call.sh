@@ -20,11 +20,12 @@ TASK=${TASK:-hopper}  # or several: TASK=hopper,walker2d
 METHODS=${METHODS:-bi,ei,ppo,fa,bmi,dr,adr}
 SEEDS=${SEEDS:-5}
 LAYOUT=${LAYOUT:-paper}
+SELECT=${SELECT:-evaluation}  # or training: the paper's model selection, no evaluations while training
 NAME=${TASK//,/_}
 T0=$(date +%s)
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT_DIR/card.txt"
 timeout $(( PAUSE + 60 )) python3 -u -m experiments.sweep --tasks "$TASK" --methods "$METHODS" --seeds "$SEEDS" \
-  --layout "$LAYOUT" --exclusive-timing --state /tmp/sweep_state --pause-after "$PAUSE" --timeout $(( PAUSE + 50 )) \
+  --layout "$LAYOUT" --select-by "$SELECT" --exclusive-timing --state /tmp/sweep_state --pause-after "$PAUSE" --timeout $(( PAUSE + 50 )) \
   --out /tmp/sweep_$NAME --archive "$OUT_DIR/sweep_$NAME.tar.gz" > "$OUT_DIR/sweep.log" 2>&1
 echo "sweep rc $? at $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timeline.txt"
 du -sh /tmp/sweep_state | tee -a "$OUT_DIR/timeline.txt"
