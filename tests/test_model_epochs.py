@@ -124,7 +124,7 @@ def test_model_epochs_must_be_a_non_negative_integer():
 
 
 def test_the_gpu_preset_runs_bi_in_two_phases_and_every_other_setup_jointly():
-    """The gpu preset's value for ``bi`` (its throughput default, benchmarks/README.md):
+    """The gpu preset's value for ``bi`` (its throughput default, docs/results.md, "Speed"):
     model_epochs=1 for bi alone, under the user's own value; the paper and cpu presets and the
     other methods keep Algorithm 1's joint update, and dr/adr stay valid on the gpu preset."""
     assert make_config({"preset": "gpu"}).model_epochs == 1
