@@ -45,7 +45,18 @@ if CPU_THREADS_VARIABLE not in _os.environ and "NPROC" not in _os.environ:
         )
 
 
-# GPU compile defaults (issue 5; measured in benchmarks/README.md). On an H100, BI-PPO's
+# MuJoCo picks its OpenGL backend when it is first imported, from MUJOCO_GL; its default
+# (GLFW) needs a display. On a machine without one, EGL renders offscreen (through the
+# NVIDIA driver on a GPU machine, Mesa's software EGL on a CPU-only one), so
+# ``evaluate render=`` draws episodes there too. A value the user set is kept.
+if (
+    "MUJOCO_GL" not in _os.environ
+    and _os.uname().sysname == "Linux"
+    and not (_os.environ.get("DISPLAY") or _os.environ.get("WAYLAND_DISPLAY"))
+):
+    _os.environ["MUJOCO_GL"] = "egl"
+
+# GPU compile defaults (measured: benchmarks/results/compile-flags-gpu/). On an H100, BI-PPO's
 # train_fn at the headline layout (Ant, 4096 envs, model_epochs=1, autotune 0) compiled in
 # 48.0 s instead of 67.0 s with the first two, and ran at 459,926 instead of 415,303 steps/s:
 # - XLA compiles matrix products as Triton gemm fusions by default, each its own Triton -> LLVM

@@ -408,6 +408,7 @@ class EpisodeTrace(NamedTuple):
     inputs: Any  # the agent's StepInput [T, ...], normalized (for timing the agent alone)
     body_pos: jax.Array  # [T, bodies, 3] world positions after the step (the renderer's input)
     body_rot: jax.Array  # [T, bodies, 4] world orientations (quaternions) after the step
+    qpos: jax.Array  # [T, nq] generalized positions after the step (MuJoCo's renderer's input)
 
 
 def _record_episode(env, agent: Agent, params, norm, setting: Corruption, key, episode_length: int) -> EpisodeTrace:
@@ -427,8 +428,8 @@ def _record_episode(env, agent: Agent, params, norm, setting: Corruption, key, e
             mean = std = jnp.full_like(transition.raw_clean, jnp.nan)
         record = (transition.raw_clean, transition.raw_obs, transition.inp.mask, mean, std)
         record += (transition.env_reward, alive, transition.inp)
-        pose = carry.env_state.pipeline_state.x
-        record += (pose.pos, pose.rot)
+        pipeline = carry.env_state.pipeline_state
+        record += (pipeline.x.pos, pipeline.x.rot, pipeline.q)
         alive = alive & ~(transition.termination + transition.truncation > 0)
         return (carry, alive), jax.tree.map(lambda x: x[0], record)
 
@@ -576,10 +577,13 @@ def evaluate_run(
     return rows
 
 
-def render_run(run_dir: str, path: str, which: str, seed: int, seed_index: int, setting_row: dict) -> str:
+def render_run(run_dir: str, path: str, which: str, seed: int, seed_index: int, setting_row: dict) -> list[str]:
     """One deterministic episode of a saved run under ``setting_row``'s test setting (an
-    ``evaluate_run`` row): Brax's viewer page at ``path`` (.html) and the belief plot beside
-    it (.png), both from ``record_episode`` (``bippo_jax.render``). Returns the plot's path."""
+    ``evaluate_run`` row), from ``record_episode`` (``bippo_jax.render``): a self-contained
+    page at ``path`` (.html: the episode drawn by MuJoCo's renderer beside the belief plot),
+    the plot beside it (.png) and Brax's interactive viewer (``_viewer.html``, which loads its
+    scripts from the network). Without an OpenGL backend the page says why in the
+    animation's place. Returns the paths written."""
     from bippo_jax import render, run_io
     from bippo_jax.envs import env_from_config
     from bippo_jax.inference import load_run
@@ -592,12 +596,20 @@ def render_run(run_dir: str, path: str, which: str, seed: int, seed_index: int, 
     trace = record_episode(
         env, run.agent, run.params, run.norm, setting, jax.random.PRNGKey(seed), config.episode_length
     )
-    run_io.write_atomic(path, render.episode_html(env, trace))
     length = "" if g["burst_length"] is None else f" L={g['burst_length']:g}"
     title = f"{config.env} {config.method}, tested under {g['mechanism']}{length} η={g['eta']:g} σ={g['sigma']:g}"
-    plot = path[: -len(".html")] + ".png"
+    stem = path[: -len(".html")]
+    plot, viewer = stem + ".png", stem + "_viewer.html"
     render.belief_figure(trace, plot, title)
-    return plot
+    try:
+        animation, note = render.episode_animation(env.sys.mj_model, trace, env.dt), ""
+    except render.RenderUnavailable as err:
+        animation, note = None, f"The episode could not be drawn here: {err}"
+        print(f"warning: {note}")
+    with open(plot, "rb") as f:
+        run_io.write_atomic(path, render.episode_page(title, animation, f.read(), note))
+    run_io.write_atomic(viewer, render.episode_html(env, trace))
+    return [path, plot, viewer]
 
 
 USAGE = """usage: python -m bippo_jax.evaluate RUN_DIR [key=value ...]
@@ -623,10 +635,11 @@ keys:
   timing=true       also measure seconds per episode (one env; agent+env and agent alone;
                     always with the mean action)
   out=FILE          where to write the JSON (default RUN_DIR/eval.json)
-  render=FILE.html  also draw one episode (the first test setting, seed's key): Brax's 3-D
-                    viewer page in FILE.html (its scripts load from the web) and the belief
-                    plot (true state, observations, missing steps, belief mean +-2 std) in
-                    FILE.png
+  render=FILE.html  also draw one episode (the first test setting, seed's key): FILE.html,
+                    one self-contained page with the episode drawn by MuJoCo's renderer
+                    beside the belief plot (true state, observations, missing steps,
+                    belief mean +-2 std), the plot alone in FILE.png, and Brax's 3-D viewer
+                    in FILE_viewer.html (its scripts load from the web)
 """
 
 _KEYS = ("which", "eta", "sigma", "mechanism", "burst_length", "episodes", "seed", "seed_index", "actions", "timing")
@@ -718,8 +731,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         checkpoint.find(run_dir, kwargs["which"])  # a missing checkpoint fails here, before compiling
         rows = evaluate_run(run_dir, **kwargs)
         if render:
-            plot = render_run(run_dir, render, kwargs["which"], kwargs["seed"], kwargs["seed_index"], rows[0])
-            print(f"wrote {render} and {plot}")
+            written = render_run(run_dir, render, kwargs["which"], kwargs["seed"], kwargs["seed_index"], rows[0])
+            print("wrote " + ", ".join(written))
         run_io.write_atomic(
             out,
             json.dumps(

@@ -10,6 +10,7 @@ against the one-program run of ``make_train`` (same update step, same random str
 from __future__ import annotations
 
 import errno
+import io
 import json
 import math
 import os
@@ -27,6 +28,7 @@ from bippo_jax import checkpoint, runner
 from bippo_jax.cli import main
 from bippo_jax.config import ConfigError, make_config, resume_config
 from bippo_jax.train import make_train
+from tests import browser
 
 ARGS = dict(
     method="bi",
@@ -275,27 +277,41 @@ def test_evaluate_cli_executes_a_saved_run_under_test_settings(uninterrupted, tm
 
 
 def test_evaluate_cli_renders_one_episode_and_its_belief(uninterrupted, tmp_path, capsys):
-    """render=FILE.html: Brax's viewer page with one pose per step of the first episode, and
-    the belief plot beside it."""
+    """render=FILE.html: a self-contained page (the episode drawn by MuJoCo's renderer, one
+    frame per step, beside the belief plot), the plot alone, and Brax's viewer page with one
+    pose per step of the first episode."""
     import base64
     import re
     import zlib
+
+    from PIL import Image
 
     from bippo_jax import evaluate
 
     page = tmp_path / "episode.html"
     args = ["eta=0.6", "sigma=0", "episodes=1", "timing=false", f"render={page}", f"out={tmp_path / 'e.json'}"]
     assert evaluate.main([uninterrupted, *args]) == 0
-    assert f"wrote {page} and {tmp_path / 'episode'}.png" in capsys.readouterr().out
+    written = f"wrote {page}, {tmp_path / 'episode'}.png, {tmp_path / 'episode'}_viewer.html"
+    assert written in capsys.readouterr().out
     html = page.read_text()
-    assert "Brax visualizer" in html
+    assert "http://" not in html and "https://" not in html  # nothing to fetch: it draws offline
+    gif = base64.b64decode(re.search(r"data:image/gif;base64,([A-Za-z0-9+/=]+)", html).group(1))
+    animation = Image.open(io.BytesIO(gif))
+    assert animation.n_frames == 20  # the spring run's 20-step episodes, a frame a step
+    first = np.asarray(animation.convert("RGB"))
+    animation.seek(animation.n_frames - 1)
+    last = np.asarray(animation.convert("RGB"))
+    assert first.std() > 5 and not np.array_equal(first, last)  # a scene, and it moves
+    assert "data:image/png;base64," in html and (tmp_path / "episode.png").stat().st_size > 10_000
+    viewer = (tmp_path / "episode_viewer.html").read_text()
+    assert "Brax visualizer" in viewer
     # the system and its states, as Brax's viewer reads them (zlib-compressed JSON, base64)
-    blob = max(re.findall(r"[A-Za-z0-9+/=]{200,}", html), key=len)
+    blob = max(re.findall(r"[A-Za-z0-9+/=]{200,}", viewer), key=len)
     scene = json.loads(zlib.decompress(base64.b64decode(blob)))
     frames = scene["states"]["x"]
-    assert len(frames) == 20  # the spring run's 20-step episodes, each pose its own
+    assert len(frames) == 20
     assert {"pos", "rot"} <= set(frames[0]) and frames[0]["pos"] != frames[-1]["pos"]
-    assert (tmp_path / "episode.png").stat().st_size > 10_000
+    assert browser.non_white_fraction(page, tmp_path / "shot.png") > 0.05  # a person sees the page drawn
 
 
 def test_evaluate_cli_executes_under_other_mechanisms(uninterrupted, tmp_path):
