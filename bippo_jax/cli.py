@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     mechanism = f"burst{config.burst_length:g}" if config.mechanism == "burst" else config.mechanism
     try:
         if resume_dir is None:
-            name = f"{config.env}-{config.method}-{mechanism}-eta{config.eta:g}-sigma{config.sigma:g}"
+            name = f"{config.env.replace(':', '-')}-{config.method}-{mechanism}-eta{config.eta:g}-sigma{config.sigma:g}"
             run_dir = run_io.make_run_dir(config.out_dir, name)
         else:
             run_dir = run_io.check_writable(resume_dir)

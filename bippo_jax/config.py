@@ -32,6 +32,37 @@ ENV_NAMES = (
     "inverted_double_pendulum",
     "humanoid",
 )
+# MuJoCo Playground's DM Control Suite (``registry.dm_control_suite.ALL_ENVS`` of playground
+# 0.2.0; a test compares): its tasks that load offline. Its locomotion and manipulation tasks
+# fetch their assets from the internet when created. Listed here so that config imports no JAX.
+PLAYGROUND_PREFIX = "playground:"  # bippo_jax.envs.PLAYGROUND_PREFIX
+PLAYGROUND_TASKS = (
+    "AcrobotSwingup",
+    "AcrobotSwingupSparse",
+    "BallInCup",
+    "CartpoleBalance",
+    "CartpoleBalanceSparse",
+    "CartpoleSwingup",
+    "CartpoleSwingupSparse",
+    "CheetahRun",
+    "FingerSpin",
+    "FingerTurnEasy",
+    "FingerTurnHard",
+    "FishSwim",
+    "HopperHop",
+    "HopperStand",
+    "HumanoidStand",
+    "HumanoidWalk",
+    "HumanoidRun",
+    "PendulumSwingup",
+    "PointMass",
+    "ReacherEasy",
+    "ReacherHard",
+    "SwimmerSwimmer6",
+    "WalkerRun",
+    "WalkerStand",
+    "WalkerWalk",
+)
 METHOD_NAMES = registry.names()  # the built-in methods; registry.names() has any registered since
 MECHANISMS = ("mcar", "mar", "burst", "dead")  # bippo_jax.corruption.MECHANISMS
 BELIEF_FEATURES = ("mean", "diag", "cholesky")
@@ -170,6 +201,10 @@ class Config:
         if self.backend != "auto":
             return self.backend
         return "generalized" if self.env == "swimmer" else "mjx"
+
+    @property
+    def is_playground(self) -> bool:
+        return self.env.startswith(PLAYGROUND_PREFIX)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -458,7 +493,7 @@ def _domains() -> dict[str, Domain]:
     """Every Config field's domain (``bippo_jax.domains``): what ``validate`` checks first."""
     d = domains
     return {
-        "env": d.choice(ENV_NAMES),
+        "env": d.choice(ENV_NAMES + tuple(PLAYGROUND_PREFIX + t for t in PLAYGROUND_TASKS)),
         "backend": d.choice(BACKENDS),
         "episode_length": d.positive_int(),
         "action_repeat": d.positive_int(),
@@ -563,6 +598,29 @@ def check_kfac(c: Config) -> None:
             raise ConfigError(f"optimizer='kfac' (ACKTR) cannot run with {what}")
 
 
+def check_env(c: Config) -> None:
+    """A Playground task: one of the DM Control Suite's (named with the ones there are, or why
+    a known other one cannot load), the package installed, and no Brax-only key set."""
+    if not (isinstance(c.env, str) and c.env.startswith(PLAYGROUND_PREFIX)):
+        return
+    task = c.env.removeprefix(PLAYGROUND_PREFIX)
+    if task not in PLAYGROUND_TASKS:
+        raise ConfigError(
+            f"env={c.env!r} is not one of MuJoCo Playground's DM Control Suite tasks, the ones that load "
+            "offline (its locomotion and manipulation tasks download their assets when created); allowed: "
+            + ", ".join(PLAYGROUND_PREFIX + t for t in PLAYGROUND_TASKS)
+        )
+    brax_only = [("backend", c.backend != "auto"), ("kinematic_reset", not c.kinematic_reset)]
+    for key, given in brax_only:
+        if given:
+            raise ConfigError(
+                f"{key}={getattr(c, key)!r} applies to Brax's tasks only; env={c.env!r} runs Playground's own "
+                f"MJX environment: leave {key} out"
+            )
+    if not installed("mujoco_playground"):
+        raise ConfigError(f"env={c.env!r} needs MuJoCo Playground: {install_line('playground', 'playground')}")
+
+
 def admit_methods(names: tuple[str, ...]) -> None:
     """``method=`` admits ``names`` (``registry.register`` calls it)."""
     DOMAINS["method"] = domains.choice(names)
@@ -611,6 +669,7 @@ def validate(config: Config) -> None:
     """Raises ConfigError naming the first bad key: each value against its ``DOMAINS`` entry
     (in field order), then the rules between keys (sizes that must divide, combinations)."""
     c = config
+    check_env(c)  # before the domain's list of every name: a Playground name gets its own message
     for f in dataclasses.fields(Config):
         check_value(f.name, getattr(c, f.name))
     check_burst_length(c.mechanism, c.burst_length)

@@ -13,7 +13,9 @@ import textwrap
 MEANINGS: dict[str, str] = {
     "env": (
         "task: ant, halfcheetah, hopper, walker2d, swimmer, reacher, inverted_pendulum, "
-        "inverted_double_pendulum, humanoid"
+        "inverted_double_pendulum, humanoid (Brax's), or `playground:<Task>`, a MuJoCo Playground DM "
+        "Control Suite task (CartpoleBalance, CheetahRun, HopperHop, WalkerWalk, ...: "
+        "`pip install '.[playground]'`)"
     ),
     "backend": "Brax backend; `auto` = mjx (generalized for swimmer)",
     "episode_length": "agent steps before truncation",

@@ -2,7 +2,10 @@
 
 The latent state s_t of the paper is the clean Brax observation (Ant: D = 27). Every task
 runs on the ``mjx`` backend unless asked otherwise; ``swimmer`` exists only on Brax's
-``generalized`` backend.
+``generalized`` backend. ``playground:<Name>`` is one of MuJoCo Playground's DM Control
+Suite tasks (the optional ``playground`` package), on MJX's JAX implementation, wrapped by
+Playground's own training wrapper (Brax's vmap, episode and auto-reset wrappers): the same
+batched ``reset``/``step``, ``obs``, ``reward``, ``done`` and ``info['truncation']``.
 """
 
 from __future__ import annotations
@@ -96,6 +99,25 @@ def kinematic_init(sys, q, qd, act=None, ctrl=None, unused_debug=False) -> mjx_p
 KINEMATIC_RESET_PIPELINE = types.SimpleNamespace(init=kinematic_init, step=mjx_pipeline.step)
 
 
+PLAYGROUND_PREFIX = "playground:"
+
+
+def is_playground(name: str) -> bool:
+    return name.startswith(PLAYGROUND_PREFIX)
+
+
+def _make_playground(name: str, episode_length: int, action_repeat: int) -> Env:
+    """Playground's DM Control Suite task ``playground:<Task>``, wrapped for training."""
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):  # its Warp import notice, as above
+            from mujoco_playground import registry, wrapper
+    except ImportError:
+        raise ImportError(f"env={name!r} needs MuJoCo Playground: pip install '.[playground]'") from None
+    task = name.removeprefix(PLAYGROUND_PREFIX)
+    env = registry.dm_control_suite.load(task, config_overrides={"impl": "jax"})  # MJX on JAX, not Warp
+    return wrapper.wrap_for_brax_training(env, episode_length=episode_length, action_repeat=action_repeat)
+
+
 def default_backend(name: str) -> str:
     return "generalized" if name == "swimmer" else "mjx"
 
@@ -119,6 +141,8 @@ def make_env(
     ``mjx.forward`` at reset, for code that reads contact or constraint fields of a reset state.
     Cached, so tests and benchmarks share one instance (and its compiled functions).
     """
+    if is_playground(name):
+        return _make_playground(name, episode_length, action_repeat)
     if name not in BRAX_NAMES:
         raise ValueError(f"unknown env {name!r}; allowed: {', '.join(BRAX_NAMES)}")
     backend = default_backend(name) if backend == "auto" else backend
@@ -148,3 +172,19 @@ def observation_size(env: Env) -> int:
     """
     keys = jax.ShapeDtypeStruct((1, 2), jnp.uint32)
     return int(jax.eval_shape(env.reset, keys).obs.shape[-1])
+
+
+def mj_model(env: Env):
+    """The task's ``mujoco.MjModel`` (what MuJoCo's renderer draws), for Brax's and Playground's tasks."""
+    return env.sys.mj_model if hasattr(env, "sys") else env.mj_model
+
+
+def poses(env_state):
+    """(body positions [..., bodies, 3], orientations [..., bodies, 4], generalized positions
+    [..., nq]) of an env state, Brax's (``pipeline_state``) or Playground's (``data``); the
+    world body is left out, as Brax's ``x`` leaves it out."""
+    if hasattr(env_state, "pipeline_state"):
+        pipeline = env_state.pipeline_state
+        return pipeline.x.pos, pipeline.x.rot, pipeline.q
+    data = env_state.data
+    return data.xpos[..., 1:, :], data.xquat[..., 1:, :], data.qpos

@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bippo_jax import normalization
+from bippo_jax import envs, normalization
 from bippo_jax.agent import Agent
 from bippo_jax.belief import Belief
 from bippo_jax.config import Config, ConfigError, check_burst_length, check_corruption, check_value, parse_overrides
@@ -428,8 +428,7 @@ def _record_episode(env, agent: Agent, params, norm, setting: Corruption, key, e
             mean = std = jnp.full_like(transition.raw_clean, jnp.nan)
         record = (transition.raw_clean, transition.raw_obs, transition.inp.mask, mean, std)
         record += (transition.env_reward, alive, transition.inp)
-        pipeline = carry.env_state.pipeline_state
-        record += (pipeline.x.pos, pipeline.x.rot, pipeline.q)
+        record += envs.poses(carry.env_state)
         alive = alive & ~(transition.termination + transition.truncation > 0)
         return (carry, alive), jax.tree.map(lambda x: x[0], record)
 
@@ -602,12 +601,14 @@ def render_run(run_dir: str, path: str, which: str, seed: int, seed_index: int, 
     plot, viewer = stem + ".png", stem + "_viewer.html"
     render.belief_figure(trace, plot, title)
     try:
-        animation, note = render.episode_animation(env.sys.mj_model, trace, env.dt), ""
+        animation, note = render.episode_animation(envs.mj_model(env), trace, env.dt), ""
     except render.RenderUnavailable as err:
         animation, note = None, f"The episode could not be drawn here: {err}"
         print(f"warning: {note}")
     with open(plot, "rb") as f:
         run_io.write_atomic(path, render.episode_page(title, animation, f.read(), note))
+    if envs.is_playground(config.env):  # Brax's viewer draws Brax systems only
+        return [path, plot]
     run_io.write_atomic(viewer, render.episode_html(env, trace))
     return [path, plot, viewer]
 

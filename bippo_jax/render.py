@@ -96,7 +96,7 @@ def episode_frames(mj_model, qpos: np.ndarray, width: int = 320, height: int = 2
 
     Each frame sets q_t, runs ``mj_forward`` (kinematics) and renders from the model's
     ``track`` camera (Brax's locomotion tasks follow the body's centre of mass with it), else
-    from MuJoCo's default free camera."""
+    its first camera, else MuJoCo's default free camera."""
     import mujoco
 
     try:
@@ -108,7 +108,7 @@ def episode_frames(mj_model, qpos: np.ndarray, width: int = 320, height: int = 2
             "(libosmesa6) before mujoco is imported"
         ) from None
     names = [mj_model.camera(i).name for i in range(mj_model.ncam)]
-    camera = names.index("track") if "track" in names else -1
+    camera = names.index("track") if "track" in names else (0 if names else -1)  # else the free camera
     data = mujoco.MjData(mj_model)
     frames = []
     try:

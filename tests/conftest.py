@@ -47,6 +47,7 @@ SLOWEST_FIRST = (
     "test_signals.py",
     "test_recorded_updates.py",
     "test_kfac.py",
+    "test_playground.py",
 )
 
 
