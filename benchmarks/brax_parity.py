@@ -16,7 +16,7 @@ After every update the parameters of both are compared leaf by leaf as steps fro
 start, in units of the leaf's largest step. Brax's networks hold our weights: our torso and
 head layers are Brax's MLP layers ``hidden_0 … hidden_n`` in order (``to_brax``).
 
-Not part of the library: SPEC.md keeps Brax's trainer out of ``bippo_jax``.
+Not part of the library: Brax's trainer stays out of ``bippo_jax`` (the library's design choice).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Brax's own PPO (``brax.training.agents.ppo.train``) as the reference trainer of the benchmarks.
 
 Shared by ``benchmarks/throughput.py`` (its Brax row) and ``experiments/brax_reference.py``
-(reward curves). Not part of the library: SPEC.md keeps Brax's trainer out of ``bippo_jax``.
+(reward curves). Not part of the library: Brax's trainer stays out of ``bippo_jax`` (the library's design choice).
 
 brax 0.14.2 calls ``jax.device_put_replicated``, which jax >= 0.10 removed;
 ``install_compat_shim`` puts back a one-host equivalent (stack a leading device axis) where
