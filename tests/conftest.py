@@ -48,6 +48,7 @@ SLOWEST_FIRST = (
     "test_recorded_updates.py",
     "test_kfac.py",
     "test_playground.py",
+    "test_envs.py",
 )
 
 

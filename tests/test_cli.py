@@ -138,6 +138,7 @@ def test_help_lists_every_key():
         assert key in result.stdout
 
 
+@pytest.mark.slow  # compiles an MJX program: outside the fast tier
 def test_tiny_cli_run_writes_config_metrics_and_params(tmp_path):
     """Run from tmp_path with a relative out_dir, as ``make train`` does (orbax needs absolute paths)."""
     result = subprocess.run(
