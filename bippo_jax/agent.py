@@ -25,6 +25,7 @@ class Agent:
     actor_critic: ActorCritic
     obs_dim: int
     action_dim: int
+    sequence_unroll: int = 1  # lax.scan's unroll where the update unrolls a carried state (dr, adr)
 
     def init(self, key: jax.Array) -> dict[str, Any]:
         """Parameters {'actor_critic': ..., 'imputer': ...}; head sizes follow the imputer's output."""
@@ -125,7 +126,7 @@ class Agent:
         after it over every step at once (``unroll``).
         """
         if self.imputer.trains_through_state:
-            return self.unroll(params, state, inputs, noise_var)
+            return self.unroll(params, state, inputs, noise_var, unroll=self.sequence_unroll)
         with jax.named_scope("refilter_scan"):
             last, states_before = self.states_before(jax.lax.stop_gradient(params), state, inputs, noise_var)
         with jax.named_scope("replay_steps"):

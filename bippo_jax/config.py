@@ -112,6 +112,7 @@ class Config:
     min_std: float = 1e-3
     num_imputations: int = 5
     lstm_size: int = 64
+    lstm_unroll: int = 1
 
     hidden_size: int = 64
     share_first_layer: bool = True
@@ -509,6 +510,7 @@ def _domains() -> dict[str, Domain]:
         "min_std": Domain("float", low=0.0, open_low=True),
         "num_imputations": d.positive_int(),
         "lstm_size": d.positive_int(),
+        "lstm_unroll": d.positive_int(),
         "hidden_size": d.positive_int(),
         "share_first_layer": d.BOOL,
         "init_log_std": Domain("float"),

@@ -56,6 +56,11 @@ MEANINGS: dict[str, str] = {
     "min_std": "floor of the transition Cholesky diagonal (normalized units)",
     "num_imputations": "K, imputations `bmi` draws per step (the action means are averaged)",
     "lstm_size": "LSTM units of `dr` and `adr`",
+    "lstm_unroll": (
+        "time steps per iteration of `dr`/`adr`'s LSTM loop in the update (`lax.scan`'s `unroll`): "
+        "the same values and gradients, fewer sequential loop iterations (each one a device "
+        "round trip on a GPU); 1 = a loop iteration a step"
+    ),
     "hidden_size": "units of the hidden layers (of the policy's, when `value_hidden_size` is set)",
     "share_first_layer": "policy, value and transition share the first layer (paper)",
     "init_log_std": "initial log std of the `gaussian` policy",
@@ -195,6 +200,7 @@ SECTIONS: dict[str, tuple[str, ...]] = {
         "min_std",
         "num_imputations",
         "lstm_size",
+        "lstm_unroll",
         "model_hidden_size",
     ),
     "networks": (

@@ -28,6 +28,7 @@ class Method(NamedTuple):
     learns_model: bool = False
 
 
+LSTM_KEYS = ("lstm_size", "lstm_unroll")
 BUILT_IN = (
     Method(
         "bi",
@@ -60,8 +61,8 @@ BUILT_IN = (
         config_keys=("model_hidden_size",),
         learns_model=True,
     ),
-    Method("dr", "bippo_jax.methods.recurrent", "an LSTM over [x_t, w_t]", True, ("lstm_size",), True),
-    Method("adr", "bippo_jax.methods.recurrent", "an LSTM over [x_t, w_t, a_{t-1}]", True, ("lstm_size",), True),
+    Method("dr", "bippo_jax.methods.recurrent", "an LSTM over [x_t, w_t]", True, LSTM_KEYS, True),
+    Method("adr", "bippo_jax.methods.recurrent", "an LSTM over [x_t, w_t, a_{t-1}]", True, LSTM_KEYS, True),
 )
 METHODS: dict[str, Method] = {m.name: m for m in BUILT_IN}
 

@@ -67,7 +67,13 @@ from bippo_jax.update import (  # noqa: F401  (re-exported)
 def make_agent(config: Config, obs_dim: int, action_dim: int) -> Agent:
     networks = config.section("networks")
     actor_critic = ActorCritic(action_dim=action_dim, **{arg: networks[key] for arg, key in CONFIG_KEYS.items()})
-    return Agent(imputer=make_imputer(config), actor_critic=actor_critic, obs_dim=obs_dim, action_dim=action_dim)
+    return Agent(
+        imputer=make_imputer(config),
+        actor_critic=actor_critic,
+        obs_dim=obs_dim,
+        action_dim=action_dim,
+        sequence_unroll=config.lstm_unroll,
+    )
 
 
 def _env_splitter(config: Config) -> Callable[..., Any]:

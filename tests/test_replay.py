@@ -141,3 +141,16 @@ def test_replay_in_parallel_would_be_wrong_for_a_state_trained_through_time():
     lstm_u = jax.tree.leaves(grad_u["imputer"])
     lstm_w = jax.tree.leaves(grad_w["imputer"])
     assert max(float(jnp.abs(a - b).max()) for a, b in zip(lstm_u, lstm_w, strict=True)) > 1e-4
+
+
+@pytest.mark.parametrize("method", ["dr", "adr"])
+def test_lstm_unroll_changes_the_loop_not_the_values(method):
+    """``lstm_unroll`` (the update's LSTM loop, ``lax.scan``'s ``unroll``): replay with 3 steps
+    an iteration (T = 7: a remainder too) and fully unrolled give what one step an iteration gives."""
+    agent = make(method)
+    params = perturbed(agent.init(jax.random.PRNGKey(0)))
+    start = start_state(agent, params)
+    for unroll in (3, T):
+        unrolled = make(f"{method}:lstm_unroll={unroll}")
+        assert unrolled.sequence_unroll == unroll
+        assert_same_values_and_gradients(agent.replay, unrolled.replay, agent, params, start, sequence())
