@@ -22,7 +22,8 @@ gradient steps in 2M env steps, as Baselines' ppo2 takes. The samples come from 
 GAE is cut every 32 steps and bootstrapped from V (``results/paper_layout_cpu_hopper/``:
 on the CPU the Hopper oracle peaked as at 8 × 256 in 4 of 5 seeds). Every method's
 carried state is re-filtered once per epoch with that epoch's parameters
-(``refilter=epoch``; DR and ADR unroll their LSTM per minibatch). An evaluation of 10
+(``refilter=epoch``; DR and ADR unroll their LSTM per minibatch, with no loop inside a
+32-step sequence: ``lstm_unroll=32``, the same values). An evaluation of 10
 episodes every 61 updates (16 in a run).
 
 ``--layout gpu`` is the earlier layout that kept the grid's sequential steps few: 256 envs ×
@@ -112,6 +113,9 @@ LAYOUTS = {
         update_epochs=10,
         lr_schedule="linear",
         refilter="epoch",
+        # DR/ADR's LSTM over each 32-step sequence without a loop (the same values and
+        # gradients): 0.863 instead of 1.224 s an update on an H200 (results/dr_lstm_unroll_h200/).
+        lstm_unroll=32,
         eval_every=61,
         num_eval_envs=10,
     ),
