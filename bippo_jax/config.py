@@ -35,7 +35,7 @@ ENV_NAMES = (
 # MuJoCo Playground's DM Control Suite (``registry.dm_control_suite.ALL_ENVS`` of playground
 # 0.2.0; a test compares): its tasks that load offline. Its locomotion and manipulation tasks
 # fetch their assets from the internet when created. Listed here so that config imports no JAX.
-PLAYGROUND_PREFIX = "playground:"  # bippo_jax.envs.PLAYGROUND_PREFIX
+PLAYGROUND_PREFIX = "playground:"  # env=playground:<Task> (bippo_jax.envs reads it)
 PLAYGROUND_TASKS = (
     "AcrobotSwingup",
     "AcrobotSwingupSparse",
@@ -202,10 +202,6 @@ class Config:
         if self.backend != "auto":
             return self.backend
         return "generalized" if self.env == "swimmer" else "mjx"
-
-    @property
-    def is_playground(self) -> bool:
-        return self.env.startswith(PLAYGROUND_PREFIX)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

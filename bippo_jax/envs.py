@@ -29,6 +29,8 @@ from brax import envs as brax_envs
 from brax.envs.base import Env
 from brax.mjx import pipeline as mjx_pipeline
 
+from bippo_jax.config import PLAYGROUND_PREFIX, install_line
+
 # Our names -> Brax registry names (identical today; kept explicit so a Brax rename
 # breaks here, with a clear message, not deep in a trace).
 BRAX_NAMES = {
@@ -99,9 +101,6 @@ def kinematic_init(sys, q, qd, act=None, ctrl=None, unused_debug=False) -> mjx_p
 KINEMATIC_RESET_PIPELINE = types.SimpleNamespace(init=kinematic_init, step=mjx_pipeline.step)
 
 
-PLAYGROUND_PREFIX = "playground:"
-
-
 def is_playground(name: str) -> bool:
     return name.startswith(PLAYGROUND_PREFIX)
 
@@ -112,7 +111,7 @@ def _make_playground(name: str, episode_length: int, action_repeat: int) -> Env:
         with contextlib.redirect_stdout(io.StringIO()):  # its Warp import notice, as above
             from mujoco_playground import registry, wrapper
     except ImportError:
-        raise ImportError(f"env={name!r} needs MuJoCo Playground: pip install '.[playground]'") from None
+        raise ImportError(f"env={name!r} needs MuJoCo Playground: {install_line('playground', 'playground')}") from None
     task = name.removeprefix(PLAYGROUND_PREFIX)
     env = registry.dm_control_suite.load(task, config_overrides={"impl": "jax"})  # MJX on JAX, not Warp
     return wrapper.wrap_for_brax_training(env, episode_length=episode_length, action_repeat=action_repeat)

@@ -539,13 +539,12 @@ def evaluate_run(
     """
     if actions not in ACTIONS:
         raise ConfigError(f"actions={actions!r}: allowed: {', '.join(ACTIONS)}")
-    from bippo_jax.envs import env_from_config
     from bippo_jax.inference import load_run
 
     run = load_run(run_dir, which, seed_index)
     config = run.config
     grid = settings_grid(config, etas, sigmas, mechanisms, burst_lengths)
-    env = env_from_config(config)
+    env = envs.env_from_config(config)
     key = jax.random.PRNGKey(seed)
     deterministic = actions == "mean"
 
@@ -584,14 +583,13 @@ def render_run(run_dir: str, path: str, which: str, seed: int, seed_index: int, 
     scripts from the network). Without an OpenGL backend the page says why in the
     animation's place. Returns the paths written."""
     from bippo_jax import render, run_io
-    from bippo_jax.envs import env_from_config
     from bippo_jax.inference import load_run
 
     run = load_run(run_dir, which, seed_index)
     config = run.config
     g = setting_row
     setting = with_setting(run.setting, g["eta"], g["sigma"], g["mechanism"], g["burst_length"])
-    env = env_from_config(config)
+    env = envs.env_from_config(config)
     trace = record_episode(
         env, run.agent, run.params, run.norm, setting, jax.random.PRNGKey(seed), config.episode_length
     )
@@ -599,14 +597,13 @@ def render_run(run_dir: str, path: str, which: str, seed: int, seed_index: int, 
     title = f"{config.env} {config.method}, tested under {g['mechanism']}{length} η={g['eta']:g} σ={g['sigma']:g}"
     stem = path[: -len(".html")]
     plot, viewer = stem + ".png", stem + "_viewer.html"
-    render.belief_figure(trace, plot, title)
+    plot_png = render.belief_figure(trace, plot, title)
     try:
         animation, note = render.episode_animation(envs.mj_model(env), trace, env.dt), ""
     except render.RenderUnavailable as err:
         animation, note = None, f"The episode could not be drawn here: {err}"
         print(f"warning: {note}")
-    with open(plot, "rb") as f:
-        run_io.write_atomic(path, render.episode_page(title, animation, f.read(), note))
+    run_io.write_atomic(path, render.episode_page(title, animation, plot_png, note))
     if envs.is_playground(config.env):  # Brax's viewer draws Brax systems only
         return [path, plot]
     run_io.write_atomic(viewer, render.episode_html(env, trace))

@@ -57,8 +57,9 @@ def episode_html(env, trace) -> str:
     return html.render(env.sys, frames)
 
 
-def belief_figure(trace, path: str, title: str = "", dims: int = 6, steps: int = 200) -> None:
-    """PNG of the first ``dims`` dimensions over the first ``steps`` steps of the episode.
+def belief_figure(trace, path: str, title: str = "", dims: int = 6, steps: int = 200) -> bytes:
+    """PNG of the first ``dims`` dimensions over the first ``steps`` steps of the episode,
+    written to ``path`` and returned (the page embeds the same bytes).
 
     Needs matplotlib (``pip install matplotlib``)."""
     try:
@@ -87,8 +88,12 @@ def belief_figure(trace, path: str, title: str = "", dims: int = 6, steps: int =
     axes[-1, 0].set_xlabel("step")
     fig.suptitle(title or "one executed episode")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
+    with open(path, "wb") as f:
+        f.write(buffer.getvalue())
+    return buffer.getvalue()
 
 
 def episode_frames(mj_model, qpos: np.ndarray, width: int = 320, height: int = 240) -> np.ndarray:
