@@ -43,8 +43,10 @@ them one at a time (``--priority``, default ``bi``, first once compiled) for uns
 timings; ``--exclusive-timing`` trains them concurrently (steps/s of a shared device) and
 times each one's execution alone, once no program is training any more. On an H100
 (2026-12-16) a chunk of 27 BI runs took 2.5× the time of one of 3 oracle runs: more runs
-in a program cost little extra wall time. What sharing the GPU between programs costs
-each of them is not measured yet.
+in a program cost little extra wall time. Programs side by side take turns on the device
+rather than overlap (H200, 2026-12-24, ``results/paper_layout_grid_hopper/``: Hopper's oracle
+took 26.5 s a chunk alone and ~160 s beside four other programs), so a grid costs about the
+sum of its programs' times alone: more runs in one program are cheap, more programs are not.
 A program's result is written as soon as its grid is done, before its timings.
 
 A grid longer than one GPU job (10 minutes): ``--state DIR --pause-after S`` saves each
