@@ -44,7 +44,8 @@ def git_commit() -> str | None:
 
 
 def run_header() -> dict[str, Any]:
-    """The fields every experiment summary starts with: UTC date, device kind, jax version, commit.
+    """The fields every experiment summary starts with: UTC date, device kind, jax version,
+    commit, and XLA_FLAGS as the backends read them (they can change a program's speed).
 
     ``metadata`` below is the benchmarks' fuller record (library versions, platform, command).
     """
@@ -53,6 +54,7 @@ def run_header() -> dict[str, Any]:
         "device": jax.devices()[0].device_kind,
         "jax": jax.__version__,
         "git_commit": git_commit(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
 

@@ -82,3 +82,16 @@ def test_missing_xla_flags_keeps_the_users_setting():
     defaults = {"a": "0", "b": "1"}
     assert missing_xla_flags("--a=5 --b_c=2", defaults) == ["--b=1"]
     assert missing_xla_flags("", defaults) == ["--a=0", "--b=1"]
+
+
+def test_experiment_summaries_record_the_xla_flags_in_force():
+    """A summary's timings depend on XLA_FLAGS (command buffers, autotuning): ``run_header``
+    records them as the backends read them, the user's flag after bippo_jax's defaults."""
+    script = "import json, bippo_jax, benchmarks.report as r; print(json.dumps(r.run_header()))"
+    env = {k: v for k, v in os.environ.items() if k not in VARIABLES}
+    env["XLA_FLAGS"] = "--xla_cpu_enable_fast_math=false"
+    result = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    header = json.loads(result.stdout.strip().splitlines()[-1])
+    assert header["xla_flags"] == DEFAULT_FLAGS + " --xla_cpu_enable_fast_math=false"
+    assert {"date", "device", "jax", "git_commit"} <= set(header)
