@@ -58,6 +58,38 @@ PUBLISHED_ANT = dict(
 )
 
 
+def playground_settings(task: str) -> dict[str, Any]:
+    """MuJoCo Playground's published PPO settings for a DM Control Suite ``task``
+    (``mujoco_playground.config.dm_control_suite_params.brax_ppo_config``), as a flat dict of
+    ``brax.training.agents.ppo.train`` arguments: for CheetahRun and WalkerWalk 60M steps,
+    2,048 envs, 1,024 × 32 sequences of 30 steps per update, 16 epochs, γ 0.995, lr 1e-3,
+    entropy cost 1e-2, reward scaling 10 and Brax's default networks."""
+    from mujoco_playground.config import dm_control_suite_params
+
+    return dict(dm_control_suite_params.brax_ppo_config(task).to_dict())
+
+
+def reference_env(env_name: str) -> tuple[Any, dict[str, Any]]:
+    """The env Brax's trainer gets for ``env_name``, and the extra ``train`` arguments it needs.
+
+    A Brax task comes from ``brax.envs`` on its default backend and is wrapped by Brax's
+    trainer. ``playground:<Task>`` is Playground's DM Control Suite task on MJX
+    (``impl="jax"``, as ``bippo_jax.envs`` makes it), wrapped by Playground's own
+    ``wrap_for_brax_training``, the way Playground trains it.
+    """
+    from bippo_jax.config import PLAYGROUND_PREFIX
+
+    if env_name.startswith(PLAYGROUND_PREFIX):
+        from mujoco_playground import registry, wrapper
+
+        task = env_name.removeprefix(PLAYGROUND_PREFIX)
+        env = registry.dm_control_suite.load(task, config_overrides={"impl": "jax"})
+        return env, {"wrap_env_fn": wrapper.wrap_for_brax_training}
+    from brax import envs
+
+    return envs.get_environment(env_name, backend=default_backend(env_name)), {}
+
+
 def install_compat_shim() -> None:
     """Adds ``jax.device_put_replicated`` (removed in jax 0.10) for brax 0.14.2, if missing."""
     if not hasattr(jax, "device_put_replicated"):
@@ -72,7 +104,8 @@ def train(
     run_evals: bool = True,
     on_progress: Callable[[int, dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
-    """Runs ``brax.training.agents.ppo.train(**settings)`` on ``env_name`` and times it.
+    """Runs ``brax.training.agents.ppo.train(**settings)`` on ``env_name`` (a Brax task or
+    ``playground:<Task>``, ``reference_env``) and times it.
 
     ``settings`` must hold ``num_timesteps`` and ``num_evals`` (at least 4, so that at least
     one training epoch follows the two that compile). With ``run_evals=False`` Brax skips
@@ -83,7 +116,6 @@ def train(
     if settings["num_evals"] < WARMUP_EPOCHS + 2:
         raise ValueError(f"num_evals must be >= {WARMUP_EPOCHS + 2}: the first {WARMUP_EPOCHS} epochs compile")
     install_compat_shim()
-    from brax import envs
     from brax.training.agents.ppo import train as brax_ppo
 
     times, steps, walltimes, rewards = [], [], [], []
@@ -97,9 +129,9 @@ def train(
         if on_progress is not None:
             on_progress(int(step), metrics)
 
-    env = envs.get_environment(env_name, backend=default_backend(env_name))
+    env, env_arguments = reference_env(env_name)
     start = time.perf_counter()
-    brax_ppo.train(environment=env, progress_fn=progress, run_evals=run_evals, **settings)
+    brax_ppo.train(environment=env, progress_fn=progress, run_evals=run_evals, **env_arguments, **settings)
     total_s = time.perf_counter() - start
 
     # With evaluations, Brax reports step 0 before training; drop it for the epoch timings.

@@ -4,16 +4,24 @@
     python -m experiments.brax_reference --env hopper --num-envs 64 --brax-unroll-length 10 \
         --brax-batch-size 64 --brax-num-minibatches 8 --steps 300000 --out /tmp/hopper_reference
 
+    python -m experiments.brax_reference --env playground:CheetahRun --out /tmp/cheetah_reference
+
 Runs, in order: (1) BI-PPO with the paper's MAR mechanism, η = 0.3, σ = 1; (2) our oracle
 ``ppo`` on clean observations; (3) ``brax.training.agents.ppo.train``. The defaults are
-Brax's published Ant settings at 4096 envs. Both trainers get the same samples per update,
-split into the same number of minibatches: Brax collects ``batch_size · num_minibatches``
-sequences of ``unroll_length`` steps per update; ours collects ``num_envs × unroll_length``
-steps, with ``unroll_length = brax_unroll · brax_batch · brax_minibatches / num_envs``, and
-(for the oracle) cuts them into sequences of Brax's unroll length, so a minibatch holds the
-same number of the same kind of sequences, and computes GAE within windows of that length
-(``advantage_horizon``), as Brax does within each unroll. The other PPO settings are our ``gpu`` preset,
-which has Brax's γ = 0.97, reward scaling 10, 4 epochs and lr 3e-4 (no entropy bonus since 2026-12-14).
+Brax's published Ant settings at 4096 envs; for ``playground:<Task>`` they are Playground's
+published PPO settings for that task (``brax_ppo.playground_settings``: for CheetahRun 60M
+steps, 2,048 envs, 16 epochs, γ 0.995, lr 1e-3), and Brax's trainer gets Playground's env
+wrapped by Playground's ``wrap_for_brax_training``, as Playground trains it.
+
+Both trainers get the same samples per update, split into the same number of minibatches:
+Brax collects ``batch_size · num_minibatches`` sequences of ``unroll_length`` steps per
+update; ours collects ``num_envs × unroll_length`` steps, with ``unroll_length =
+brax_unroll · brax_batch · brax_minibatches / num_envs``, and (for the oracle) cuts them
+into sequences of Brax's unroll length, so a minibatch holds the same number of the same
+kind of sequences, and computes GAE within windows of that length (``advantage_horizon``),
+as Brax does within each unroll. Brax's discount, learning rate, epochs and reward scaling
+are ours too (``our_settings``); the other PPO settings are our ``gpu`` preset (no entropy
+bonus since 2026-12-14).
 
 Writes one learning curve CSV per run (reward vs env steps), a JSON summary with device,
 jax version, date and configs, and prints a short table last. Each run's results are
@@ -45,7 +53,7 @@ import numpy as np
 
 # bippo_jax before any JAX computation: its import sizes XLA's CPU thread pool.
 from benchmarks import brax_ppo, report
-from bippo_jax.config import make_config, parse_overrides
+from bippo_jax.config import PLAYGROUND_PREFIX, make_config, parse_overrides
 from bippo_jax.run_io import Progress, best_episode_return
 from bippo_jax.train import make_train
 
@@ -99,9 +107,15 @@ def run_ours(name: str, overrides: dict, out: str, device_turn=contextlib.nullco
     }
 
 
-def run_brax(args: argparse.Namespace) -> dict:
-    settings = {
-        **brax_ppo.PUBLISHED_ANT,
+def brax_settings(args: argparse.Namespace) -> dict:
+    """Brax's PPO settings: the published ones for ``args.env`` (Playground's for
+    ``playground:<Task>``, ``brax_ppo.playground_settings``; Brax's Ant settings otherwise),
+    with the sizes given on the command line on top."""
+    if args.env.startswith(PLAYGROUND_PREFIX):
+        base = brax_ppo.playground_settings(args.env.removeprefix(PLAYGROUND_PREFIX))
+    else:
+        base = {**brax_ppo.PUBLISHED_ANT, "num_timesteps": 10_000_000, "num_evals": 10}
+    given = {
         "num_timesteps": args.steps,
         "num_evals": args.brax_num_evals,
         "episode_length": args.episode_length,
@@ -112,7 +126,43 @@ def run_brax(args: argparse.Namespace) -> dict:
         "num_eval_envs": args.num_eval_envs,
         "seed": args.brax_seed,
     }
+    return {"num_eval_envs": 128, **base, **{k: v for k, v in given.items() if v is not None}}
 
+
+def our_settings(env: str, brax: dict, eval_every: int) -> dict:
+    """Our runs' shared overrides, laid out as Brax's settings ``brax`` lay out its samples.
+
+    The same samples per update in the same number of minibatches, sequences of Brax's unroll
+    length with GAE within them (``advantage_horizon``), and Brax's discount, learning rate,
+    epochs, reward scaling and episode; the rest is our ``gpu`` preset (no entropy bonus:
+    Brax's is tuned for its tanh-squashed policy, see ``bippo_jax.config``). Evaluated as
+    Brax evaluates: fresh envs, one full episode each, sampled actions.
+    """
+    steps_per_update = brax["unroll_length"] * brax["batch_size"] * brax["num_minibatches"]
+    if steps_per_update % brax["num_envs"]:
+        raise ValueError(f"Brax's {steps_per_update} steps per update do not split over {brax['num_envs']} envs")
+    return dict(
+        preset="gpu",
+        env=env,
+        episode_length=brax["episode_length"],
+        action_repeat=brax["action_repeat"],
+        total_steps=brax["num_timesteps"],
+        num_envs=brax["num_envs"],
+        unroll_length=steps_per_update // brax["num_envs"],
+        num_minibatches=brax["num_minibatches"],
+        advantage_horizon=brax["unroll_length"],  # Brax computes GAE within each unroll
+        gamma=brax["discounting"],
+        learning_rate=brax["learning_rate"],
+        update_epochs=brax["num_updates_per_batch"],
+        reward_scaling=brax["reward_scaling"],
+        sigma=1.0,
+        eval_every=eval_every,
+        num_eval_envs=brax["num_eval_envs"],
+        deterministic_eval=False,
+    )
+
+
+def run_brax(env: str, settings: dict, out: str) -> dict:
     start = time.perf_counter()
 
     def progress(step, metrics):
@@ -121,57 +171,45 @@ def run_brax(args: argparse.Namespace) -> dict:
         reward = float(metrics["eval/episode_reward"])
         print(f"brax step {step:>11,}  eval reward {reward:9.2f}  at {time.perf_counter() - start:6.1f} s", flush=True)
 
-    result = brax_ppo.train(args.env, settings, run_evals=True, on_progress=progress)
-    write_curve(f"{args.out}/brax_ppo_curve.csv", result.pop("curve_steps"), result.pop("curve_rewards"))
+    result = brax_ppo.train(env, settings, run_evals=True, on_progress=progress)
+    write_curve(f"{out}/brax_ppo_curve.csv", result.pop("curve_steps"), result.pop("curve_rewards"))
     return result
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="ant")
-    parser.add_argument("--steps", type=int, default=10_000_000)
-    parser.add_argument("--num-envs", type=int, default=4096)
-    parser.add_argument("--episode-length", type=int, default=1000)
-    parser.add_argument("--brax-unroll-length", type=int, default=5)
-    parser.add_argument("--brax-batch-size", type=int, default=2048)
-    parser.add_argument("--brax-num-minibatches", type=int, default=32)
-    parser.add_argument("--brax-num-evals", type=int, default=10)
-    parser.add_argument("--brax-seed", type=int, default=brax_ppo.PUBLISHED_ANT["seed"], help="Brax's PPO's seed")
+    parser.add_argument("--env", default="ant", help="a Brax task or playground:<Task>")
+    # Unset sizes come from the reference's published settings (brax_settings).
+    parser.add_argument("--steps", type=int, help="env steps per run (Ant: 10M; Playground: its config's)")
+    parser.add_argument("--num-envs", type=int)
+    parser.add_argument("--episode-length", type=int)
+    parser.add_argument("--brax-unroll-length", type=int)
+    parser.add_argument("--brax-batch-size", type=int)
+    parser.add_argument("--brax-num-minibatches", type=int)
+    parser.add_argument("--brax-num-evals", type=int)
+    parser.add_argument("--brax-seed", type=int, help="Brax's PPO's seed")
     parser.add_argument("--eval-every", type=int, default=3, help="our updates between evaluations")
-    parser.add_argument("--num-eval-envs", type=int, default=128)
+    parser.add_argument("--num-eval-envs", type=int)
     parser.add_argument("--bi-seq-len", type=int, default=16, help="BI-PPO's re-filtered sequence length")
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="extra config override for our runs"
     )
     parser.add_argument("--out", default="experiments/results/ant_reference")
     parser.add_argument("--only", default="bi,ppo,brax", help="comma-separated subset of bi,ppo,brax")
-    args = parser.parse_args()
-    brax_steps_per_update = args.brax_unroll_length * args.brax_batch_size * args.brax_num_minibatches
-    if brax_steps_per_update % args.num_envs:
-        parser.error(f"Brax's {brax_steps_per_update} steps per update do not split over {args.num_envs} envs")
+    args = parser.parse_args(argv)
+    settings = brax_settings(args)
+    try:
+        common = our_settings(args.env, settings, args.eval_every)
+    except ValueError as e:
+        parser.error(str(e))
     os.makedirs(args.out, exist_ok=True)
-    # Evaluated as Brax evaluates: fresh envs, one full episode each, sampled actions.
-    common = dict(
-        preset="gpu",
-        env=args.env,
-        episode_length=args.episode_length,
-        total_steps=args.steps,
-        num_envs=args.num_envs,
-        unroll_length=brax_steps_per_update // args.num_envs,
-        num_minibatches=args.brax_num_minibatches,
-        advantage_horizon=args.brax_unroll_length,  # Brax computes GAE within each unroll
-        sigma=1.0,
-        eval_every=args.eval_every,
-        num_eval_envs=args.num_eval_envs,
-        deterministic_eval=False,
-    )
     common.update(parse_overrides(args.set))
     bi = {**common, "method": "bi", "mechanism": "mar", "eta": 0.3, "seq_len": args.bi_seq_len}
-    oracle = {**common, "method": "ppo", "eta": 0.0, "seq_len": args.brax_unroll_length}
+    oracle = {**common, "method": "ppo", "eta": 0.0, "seq_len": settings["unroll_length"]}
     runs = {
         "bi": lambda: run_ours("bi_ppo_eta0.3", bi, args.out),
         "ppo": lambda: run_ours("oracle_ppo_clean", oracle, args.out),
-        "brax": lambda: run_brax(args),
+        "brax": lambda: run_brax(args.env, settings, args.out),
     }
     summary = {
         "env": args.env,
@@ -186,7 +224,8 @@ def main() -> None:
         summary["runs"].append(result)
         with open(f"{args.out}/summary.json", "w") as f:
             json.dump(summary, f, indent=2)
-    print(f"\n{summary['device']}, jax {summary['jax']}, {args.env}, {args.steps:,} env steps, {args.num_envs} envs")
+    steps, envs = settings["num_timesteps"], settings["num_envs"]
+    print(f"\n{summary['device']}, jax {summary['jax']}, {args.env}, {steps:,} env steps, {envs} envs")
     print(f"{'run':<18}{'steps/s':>12}{'compile s':>11}{'final':>10}{'best':>10}")
     for r in summary["runs"]:
         if "error" in r:

@@ -104,3 +104,63 @@ def test_evaluate_renders_and_load_policy_serves_a_playground_run(run_dir, tmp_p
     policy_fn, state = bippo_jax.load_policy(run_dir)
     action, state = jax.jit(policy_fn)(jnp.zeros(5), jnp.array([True, False, True, True, True]), state)
     assert action.shape == (1,) and np.all(np.abs(np.asarray(action)) <= 1.0)
+
+
+def reference_args(env, **sizes):
+    """``experiments.brax_reference``'s command-line sizes: unset unless given."""
+    import types
+
+    names = ("steps", "num_envs", "episode_length", "brax_unroll_length", "brax_batch_size")
+    names += ("brax_num_minibatches", "brax_num_evals", "num_eval_envs", "brax_seed")
+    return types.SimpleNamespace(env=env, **{n: sizes.get(n) for n in names})
+
+
+def test_the_reference_takes_playgrounds_published_settings_for_both_trainers():
+    """Brax's trainer gets Playground's config for the task; ours the same samples per update,
+    minibatches, discount, learning rate, epochs and reward scaling."""
+    from mujoco_playground.config import dm_control_suite_params
+
+    from experiments.brax_reference import brax_settings, our_settings
+
+    published = dm_control_suite_params.brax_ppo_config("CheetahRun")
+    brax = brax_settings(reference_args("playground:CheetahRun"))
+    assert {k: brax[k] for k in published} == dict(published.to_dict())
+    ours = make_config(our_settings("playground:CheetahRun", brax, eval_every=3))
+    assert ours.steps_per_update == published.unroll_length * published.batch_size * published.num_minibatches
+    assert (ours.num_envs, ours.num_minibatches, ours.advantage_horizon) == (2048, 32, 30)
+    assert (ours.gamma, ours.learning_rate, ours.update_epochs) == (0.995, 1e-3, 16)
+    assert (ours.reward_scaling, ours.total_steps, ours.episode_length) == (10.0, 60_000_000, 1000)
+    # Sizes given on the command line win over the published ones.
+    assert brax_settings(reference_args("playground:CheetahRun", num_envs=64))["num_envs"] == 64
+
+
+def test_the_reference_keeps_brax_ant_settings_for_brax_tasks():
+    """For a Brax task nothing moved: our runs get the ``gpu`` preset's Brax values."""
+    from benchmarks.brax_ppo import PUBLISHED_ANT
+    from experiments.brax_reference import brax_settings, our_settings
+
+    brax = brax_settings(reference_args("ant"))
+    assert {k: brax[k] for k in PUBLISHED_ANT} == PUBLISHED_ANT
+    ours = make_config(our_settings("ant", brax, eval_every=3))
+    gpu = make_config({"preset": "gpu", "env": "ant"})
+    for key in ("gamma", "learning_rate", "update_epochs", "reward_scaling", "num_envs", "num_minibatches"):
+        assert getattr(ours, key) == getattr(gpu, key), key
+    assert (ours.unroll_length, ours.advantage_horizon, ours.total_steps) == (80, 5, 10_000_000)
+
+
+def test_the_reference_trains_playgrounds_task_with_both_trainers(tmp_path):
+    """Tiny sizes: our oracle and Brax's PPO on Playground's env each train and evaluate."""
+    import json
+
+    from experiments import brax_reference
+
+    sizes = "--num-envs 8 --brax-unroll-length 4 --brax-batch-size 8 --brax-num-minibatches 2 --brax-num-evals 4"
+    argv = f"--env {TASK} --steps 1920 --episode-length 20 --num-eval-envs 4 --eval-every 10 {sizes}".split()
+    brax_reference.main([*argv, "--only", "ppo,brax", "--out", str(tmp_path)])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    runs = {r["name"]: r for r in summary["runs"]}
+    assert set(runs) == {"oracle_ppo_clean", "brax_ppo"}, runs
+    assert all("error" not in r for r in runs.values()), runs
+    assert runs["oracle_ppo_clean"]["finite"] and np.isfinite(runs["brax_ppo"]["final_reward"])
+    assert runs["oracle_ppo_clean"]["config"]["gamma"] == 0.995  # Playground's discount
+    assert (tmp_path / "brax_ppo_curve.csv").exists() and (tmp_path / "oracle_ppo_clean_curve.csv").exists()
