@@ -55,7 +55,7 @@ from bippo_jax.rollout import (
     reset,
     run_episodes,
 )
-from bippo_jax.train import TrainState, jit_one_signature, make_trainer, raw_key
+from bippo_jax.train import TrainState, jit_one_signature, make_trainer, raw_key, scan_updates
 
 
 def execute(
@@ -213,8 +213,9 @@ class ProtocolResult(NamedTuple):
     tests: tuple[EpisodeMetrics, ...] = ()
 
 
-# How the protocol scores each chunk's parameters: evaluation episodes, or training's own.
-SELECT_BY = ("evaluation", "training")
+# How the protocol scores parameters: each chunk's by evaluation episodes or by its updates'
+# mean training return, or every update's by its own training return (the paper's rule).
+SELECT_BY = ("evaluation", "training", "update")
 
 
 def _keep_better(best: Snapshot, candidate: Snapshot) -> Snapshot:
@@ -286,7 +287,12 @@ def make_protocol(
     over its updates of the ``episode_return`` metric (the last finished episodes' mean
     return, corrupted as training sees them), as Baselines-style model selection by training
     performance does: no evaluation episodes run during training at all, and
-    ``eval_returns`` holds these scores.
+    ``eval_returns`` holds these scores. ``select_by="update"`` is the paper's rule ("save
+    the trained model every 2048 timesteps", one update at its layout, and execute the one
+    with the best training performance): after every update k the parameters θ_k that
+    collected its rollout are kept if that update's ``episode_return`` is the best so far,
+    so the kept model is the one the score measured rather than a chunk's last; a chunk's
+    ``eval_returns`` entry is its best update's score.
 
     The evaluation is unconditional rather than a ``lax.cond`` inside the update: under
     ``vmap`` (seeds, settings) a cond on the batched update counter becomes a select that
@@ -316,10 +322,22 @@ def make_protocol(
         # of the versions that trained a last, shorter chunk as a program of its own).
         return jax.random.split(jax.random.fold_in(key, 2), num_full + 1)[index]
 
+    def keeping_best(carry: tuple[TrainState, Snapshot], scheduled_update):
+        # One update; θ_k, the parameters that collected its rollout, scored by its training return.
+        state, best = carry
+        acted = Snapshot(state.params, state.norm, None, state.update)
+        state, metrics = trainer.step(state, scheduled_update)
+        return (state, _keep_better(best, acted._replace(eval_return=metrics["episode_return"]))), metrics
+
     def train_chunk(carry: ProtocolCarry, key, index) -> tuple[ProtocolCarry, ChunkRecord]:
         # With a shorter last chunk every chunk runs eval_every update slots, of which the
         # last chunk fills `rest`: one compiled update (and evaluation) serves them all.
         num_active = jnp.minimum(every, config.num_updates - index * every) if rest else None
+        if select_by == "update":
+            (state, best), metrics = scan_updates(keeping_best, (carry.state, carry.best), every, None, num_active)
+            active = jnp.arange(every) < (every if num_active is None else num_active)
+            score = jnp.max(jnp.where(active, metrics["episode_return"], -jnp.inf))
+            return ProtocolCarry(state, best), ChunkRecord(metrics, score, state.update)
         state, metrics = trainer.run(carry.state, every, None, num_active)
         if select_by == "training":  # the chunk's active updates' training returns
             active = jnp.arange(every) < (every if num_active is None else num_active)

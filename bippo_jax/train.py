@@ -94,6 +94,10 @@ class Trainer(NamedTuple):
     agent: Agent
     env: Any
     setup: update.Setup  # what the update's phases read (bippo_jax.update)
+    # (state, scheduled update or None) -> (state, metrics): one update, what ``run`` scans
+    # (``scan_updates``); for loops that carry more than the state (the protocol's ``update``
+    # model selection keeps the best parameters after every update)
+    step: Callable[..., tuple[TrainState, dict[str, jax.Array]]]
 
 
 def raw_key(key: jax.typing.ArrayLike) -> jax.Array:
@@ -184,11 +188,16 @@ def make_trainer(config: Config, progress_fn: Callable[[dict[str, Any]], None] |
 
     run_updates = functools.partial(scan_updates, update_step)
     run = OneSignature(jax.jit(run_updates, static_argnums=1), run_arguments, static_argnums=(1,))
-    return Trainer(init=jit_one_signature(config, init_state), run=run, agent=agent, env=env, setup=setup)
+    return Trainer(
+        init=jit_one_signature(config, init_state), run=run, agent=agent, env=env, setup=setup, step=update_step
+    )
 
 
 def scan_updates(update_step, state: TrainState, num_updates: int, first_update=None, num_active=None):
-    """``num_updates`` of ``update_step`` in one ``lax.scan`` (see ``make_trainer``'s ``run``)."""
+    """``num_updates`` of ``update_step`` in one ``lax.scan`` (see ``make_trainer``'s ``run``).
+
+    ``state`` is whatever ``update_step(state, scheduled_update)`` carries: the TrainState,
+    or a tuple holding it and more (``bippo_jax.evaluate``'s per-update model selection)."""
     schedule = None if first_update is None else first_update + 1 + jnp.arange(num_updates, dtype=jnp.int32)
     if num_active is None:
         return jax.lax.scan(update_step, state, schedule, length=num_updates)

@@ -479,11 +479,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=10, help="episodes the best parameters are executed for")
     parser.add_argument(
         "--select-by",
-        choices=("evaluation", "training"),
+        choices=("evaluation", "training", "update"),
         default="evaluation",
-        help="score each chunk's parameters by evaluation episodes (default) or by its training episodes' "
-        "returns, the paper's model selection by training performance: no evaluation episodes during training "
-        "(curves.csv then holds those training scores)",
+        help="score each chunk's parameters by evaluation episodes (default) or by the mean of its updates' "
+        "training returns, or keep every update's parameters that score the best training return so far "
+        "(update: the paper's model selection by training performance, a model every 2,048 steps); with "
+        "training or update no evaluation episodes run during training (curves.csv then holds the chunks' scores)",
     )
     parser.add_argument(
         "--sampled-episodes",

@@ -389,3 +389,26 @@ def test_selection_by_training_return_scores_each_chunk_by_its_training_episodes
     np.testing.assert_allclose(returns, np.asarray(plain["episode_return"]), rtol=1e-5)
     with pytest.raises(ConfigError, match="select_by='best'"):
         make_protocol(config, select_by="best")
+
+
+def test_selection_by_update_keeps_the_parameters_that_collected_the_best_training_return(config):
+    """``select_by="update"``: after every update k the parameters θ_k that collected its
+    rollout are kept if its episode_return is the best so far (the paper's model every
+    2,048 steps); the kept model is θ_{k*}, training is unchanged, a chunk's score is its
+    best update's."""
+    protocol = make_protocol(config, 1, select_by="update")
+    key = jax.random.PRNGKey(3)
+    out = jax.jit(protocol.run)(key, 0.5, 1.0)
+    returns = np.asarray(out.metrics["episode_return"])
+    np.testing.assert_allclose(np.asarray(out.eval_returns), [returns[0:2].max(), returns[2:4].max(), returns[4]])
+    best = int(np.argmax(returns))  # ties keep the earlier, as argmax does
+    assert len(set(np.round(returns, 4))) > 1
+    assert int(out.best.update) == best  # θ_k: the parameters after k updates
+    plain_config = dataclasses.replace(config, eval_every=0)
+    plain_state, plain = make_train(plain_config)(key, 0.5, 1.0)
+    np.testing.assert_allclose(returns, np.asarray(plain["episode_return"]), rtol=1e-5)
+    trainer = make_trainer(plain_config)
+    after_best = trainer.run(trainer.init(key, 0.5, 1.0), best)[0] if best else trainer.init(key, 0.5, 1.0)
+    for kept, expected in zip(jax.tree.leaves(out.best.params), jax.tree.leaves(after_best.params), strict=True):
+        np.testing.assert_allclose(kept, expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out.best.norm.mean, after_best.norm.mean, rtol=1e-5, atol=1e-6)
