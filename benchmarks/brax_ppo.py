@@ -58,6 +58,64 @@ PUBLISHED_ANT = dict(
 )
 
 
+# Brax's published HalfCheetah settings (its training notebook's PPO for halfcheetah).
+# Brax publishes no PPO settings for Hopper (its notebook trains Hopper with SAC).
+PUBLISHED_HALFCHEETAH = dict(
+    reward_scaling=1,
+    episode_length=1000,
+    normalize_observations=True,
+    action_repeat=1,
+    unroll_length=20,
+    num_minibatches=32,
+    num_updates_per_batch=8,
+    discounting=0.95,
+    learning_rate=3e-4,
+    entropy_cost=1e-3,
+    num_envs=2048,
+    batch_size=512,
+    num_eval_envs=128,
+    seed=1,
+)
+
+
+def matching_overrides(env: str, brax: dict[str, Any], eval_every: int, preset: str = "gpu") -> dict[str, Any]:
+    """Our config overrides laid out as Brax's settings ``brax`` lay out its samples.
+
+    The same samples per update (Brax: ``batch_size · num_minibatches`` sequences of
+    ``unroll_length`` steps; ours: ``num_envs × unroll_length`` steps) in the same number of
+    minibatches, GAE within windows of Brax's unroll (``advantage_horizon``), and Brax's
+    discount, learning rate, epochs, reward scaling and episode; the rest is ``preset``'s
+    (``gpu``: no entropy bonus, Brax's is tuned for its tanh-squashed policy; ``brax``: Brax's
+    PPO choices, whose entropy cost and sequences of Brax's unroll are then taken too).
+    Evaluated as Brax evaluates: fresh envs, one full episode each, sampled actions.
+    """
+    steps_per_update = brax["unroll_length"] * brax["batch_size"] * brax["num_minibatches"]
+    if steps_per_update % brax["num_envs"]:
+        raise ValueError(f"Brax's {steps_per_update} steps per update do not split over {brax['num_envs']} envs")
+    overrides = dict(
+        preset=preset,
+        env=env,
+        episode_length=brax["episode_length"],
+        action_repeat=brax["action_repeat"],
+        total_steps=brax["num_timesteps"],
+        num_envs=brax["num_envs"],
+        unroll_length=steps_per_update // brax["num_envs"],
+        num_minibatches=brax["num_minibatches"],
+        advantage_horizon=brax["unroll_length"],  # Brax computes GAE within each unroll
+        gamma=brax["discounting"],
+        learning_rate=brax["learning_rate"],
+        update_epochs=brax["num_updates_per_batch"],
+        reward_scaling=brax["reward_scaling"],
+        sigma=1.0,
+        eval_every=eval_every,
+        num_eval_envs=brax.get("num_eval_envs", 128),
+        deterministic_eval=False,
+    )
+    if preset == "brax":
+        overrides.update(entropy_coef=brax["entropy_cost"], seq_len=brax["unroll_length"])
+    return overrides
+
+
 def playground_settings(task: str) -> dict[str, Any]:
     """MuJoCo Playground's published PPO settings for a DM Control Suite ``task``
     (``mujoco_playground.config.dm_control_suite_params.brax_ppo_config``), as a flat dict of

@@ -20,8 +20,8 @@ brax_unroll · brax_batch · brax_minibatches / num_envs``, and (for the oracle)
 into sequences of Brax's unroll length, so a minibatch holds the same number of the same
 kind of sequences, and computes GAE within windows of that length (``advantage_horizon``),
 as Brax does within each unroll. Brax's discount, learning rate, epochs and reward scaling
-are ours too (``our_settings``); the other PPO settings are our ``gpu`` preset (no entropy
-bonus since 2026-12-14).
+are ours too (``brax_ppo.matching_overrides``); the other PPO settings are our ``gpu``
+preset (no entropy bonus since 2026-12-14).
 
 Writes one learning curve CSV per run (reward vs env steps), a JSON summary with device,
 jax version, date and configs, and prints a short table last. Each run's results are
@@ -129,39 +129,6 @@ def brax_settings(args: argparse.Namespace) -> dict:
     return {"num_eval_envs": 128, **base, **{k: v for k, v in given.items() if v is not None}}
 
 
-def our_settings(env: str, brax: dict, eval_every: int) -> dict:
-    """Our runs' shared overrides, laid out as Brax's settings ``brax`` lay out its samples.
-
-    The same samples per update in the same number of minibatches, sequences of Brax's unroll
-    length with GAE within them (``advantage_horizon``), and Brax's discount, learning rate,
-    epochs, reward scaling and episode; the rest is our ``gpu`` preset (no entropy bonus:
-    Brax's is tuned for its tanh-squashed policy, see ``bippo_jax.config``). Evaluated as
-    Brax evaluates: fresh envs, one full episode each, sampled actions.
-    """
-    steps_per_update = brax["unroll_length"] * brax["batch_size"] * brax["num_minibatches"]
-    if steps_per_update % brax["num_envs"]:
-        raise ValueError(f"Brax's {steps_per_update} steps per update do not split over {brax['num_envs']} envs")
-    return dict(
-        preset="gpu",
-        env=env,
-        episode_length=brax["episode_length"],
-        action_repeat=brax["action_repeat"],
-        total_steps=brax["num_timesteps"],
-        num_envs=brax["num_envs"],
-        unroll_length=steps_per_update // brax["num_envs"],
-        num_minibatches=brax["num_minibatches"],
-        advantage_horizon=brax["unroll_length"],  # Brax computes GAE within each unroll
-        gamma=brax["discounting"],
-        learning_rate=brax["learning_rate"],
-        update_epochs=brax["num_updates_per_batch"],
-        reward_scaling=brax["reward_scaling"],
-        sigma=1.0,
-        eval_every=eval_every,
-        num_eval_envs=brax["num_eval_envs"],
-        deterministic_eval=False,
-    )
-
-
 def run_brax(env: str, settings: dict, out: str) -> dict:
     start = time.perf_counter()
 
@@ -199,7 +166,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     settings = brax_settings(args)
     try:
-        common = our_settings(args.env, settings, args.eval_every)
+        common = brax_ppo.matching_overrides(args.env, settings, args.eval_every)
     except ValueError as e:
         parser.error(str(e))
     os.makedirs(args.out, exist_ok=True)

@@ -120,12 +120,13 @@ def test_the_reference_takes_playgrounds_published_settings_for_both_trainers():
     minibatches, discount, learning rate, epochs and reward scaling."""
     from mujoco_playground.config import dm_control_suite_params
 
-    from experiments.brax_reference import brax_settings, our_settings
+    from benchmarks.brax_ppo import matching_overrides
+    from experiments.brax_reference import brax_settings
 
     published = dm_control_suite_params.brax_ppo_config("CheetahRun")
     brax = brax_settings(reference_args("playground:CheetahRun"))
     assert {k: brax[k] for k in published} == dict(published.to_dict())
-    ours = make_config(our_settings("playground:CheetahRun", brax, eval_every=3))
+    ours = make_config(matching_overrides("playground:CheetahRun", brax, eval_every=3))
     assert ours.steps_per_update == published.unroll_length * published.batch_size * published.num_minibatches
     assert (ours.num_envs, ours.num_minibatches, ours.advantage_horizon) == (2048, 32, 30)
     assert (ours.gamma, ours.learning_rate, ours.update_epochs) == (0.995, 1e-3, 16)
@@ -136,12 +137,12 @@ def test_the_reference_takes_playgrounds_published_settings_for_both_trainers():
 
 def test_the_reference_keeps_brax_ant_settings_for_brax_tasks():
     """For a Brax task nothing moved: our runs get the ``gpu`` preset's Brax values."""
-    from benchmarks.brax_ppo import PUBLISHED_ANT
-    from experiments.brax_reference import brax_settings, our_settings
+    from benchmarks.brax_ppo import PUBLISHED_ANT, matching_overrides
+    from experiments.brax_reference import brax_settings
 
     brax = brax_settings(reference_args("ant"))
     assert {k: brax[k] for k in PUBLISHED_ANT} == PUBLISHED_ANT
-    ours = make_config(our_settings("ant", brax, eval_every=3))
+    ours = make_config(matching_overrides("ant", brax, eval_every=3))
     gpu = make_config({"preset": "gpu", "env": "ant"})
     for key in ("gamma", "learning_rate", "update_epochs", "reward_scaling", "num_envs", "num_minibatches"):
         assert getattr(ours, key) == getattr(gpu, key), key
