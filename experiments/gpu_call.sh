@@ -5,6 +5,10 @@
 # sweep reports nothing paused: the state in /tmp/sweep_state does not outlive the machine.
 #   GIT_COMMIT=$(git rev-parse --short HEAD) TASK=hopper METHODS=bi,ei,ppo bash experiments/gpu_call.sh
 # Needs brax, mujoco-mjx and distrax as wheels in .whl (benchmarks/README.md, "On the GPU"); writes into OUT_DIR (default /tmp/out).
+# To carry paused programs to another machine: STATE_OUT=1 writes /tmp/sweep_state into OUT_DIR
+# after the job as sweep_state.tgz.part* (<= 15 MB each); STATE_IN=DIR unpacks, before the job,
+# every DIR/*.tgz and every DIR/*.tgz.part* group (joined in name order) into /tmp, keeping
+# files already there (tar --skip-old-files), so a state newer than the carried one stays.
 set -u
 OUT_DIR=${OUT_DIR:-/tmp/out}
 mkdir -p "$OUT_DIR"
@@ -22,6 +26,11 @@ SEEDS=${SEEDS:-5}
 LAYOUT=${LAYOUT:-paper}
 SELECT=${SELECT:-evaluation}  # or training: the paper's model selection, no evaluations while training
 NAME=${TASK//,/_}
+if [ -n "${STATE_IN:-}" ]; then
+  for archive in $(ls "$STATE_IN" | sed -n 's/\(\.tgz\)\(\.part.*\)\{0,1\}$/\1/p' | sort -u); do
+    cat "$STATE_IN/$archive"* | tar xzf - -C /tmp --skip-old-files && echo "unpacked $archive" || exit 1
+  done
+fi
 T0=$(date +%s)
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT_DIR/card.txt"
 timeout $(( PAUSE + 60 )) python3 -u -m experiments.sweep --tasks "$TASK" --methods "$METHODS" --seeds "$SEEDS" \
@@ -31,3 +40,7 @@ echo "sweep rc $? at $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timeline.txt"
 du -sh /tmp/sweep_state | tee -a "$OUT_DIR/timeline.txt"
 grep -h -E "^\[|compile" /tmp/sweep_$NAME/*.log | grep -v WARNING | tail -n 40
 tail -n 15 "$OUT_DIR/sweep.log"
+if [ "${STATE_OUT:-0}" = 1 ]; then
+  (cd /tmp && tar czf - sweep_state | split -b 15000000 - "$OUT_DIR/sweep_state.tgz.part")
+  ls -la "$OUT_DIR"/sweep_state.tgz.part*
+fi
