@@ -24,7 +24,7 @@ TASK=${TASK:-hopper}  # or several: TASK=hopper,walker2d
 METHODS=${METHODS:-bi,ei,ppo,fa,bmi,dr,adr}
 SEEDS=${SEEDS:-5}
 LAYOUT=${LAYOUT:-paper}
-SELECT=${SELECT:-evaluation}  # or training: the paper's model selection, no evaluations while training
+SELECT=${SELECT:-evaluation}  # or training, update: selection by training returns (no evaluations; results/selection_rule_cpu_hopper)
 NAME=${TASK//,/_}
 if [ -n "${STATE_IN:-}" ]; then
   for archive in $(ls "$STATE_IN" | sed -n 's/\(\.tgz\)\(\.part.*\)\{0,1\}$/\1/p' | sort -u); do
