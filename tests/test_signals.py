@@ -59,6 +59,24 @@ from bippo_jax.cli import main
 sys.exit(main(sys.argv[1:]))
 """
 
+# The SIGINT/SIGTERM test's process: after the save of each update from STALL_AT on, a pause
+# of PACE_S seconds, so that the signal sent once that update is saved reaches a run still
+# going however loaded the machine (unpaced, its 40 updates can all end before the signal:
+# seen once under the full suite on 2 cores).
+PACED_MAIN = f"""
+import os, sys, time
+from bippo_jax import checkpoint
+save = checkpoint.save
+def paced_save(*args, update, **kwargs):
+    path = save(*args, update=update, **kwargs)
+    if update >= {STALL_AT}:
+        time.sleep(float(os.environ.get("PACE_S", "0.5")))
+    return path
+checkpoint.save = paced_save
+from bippo_jax.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
 
 @pytest.fixture(scope="module")
 def environment(tmp_path_factory):
@@ -139,8 +157,8 @@ def uninterrupted(environment, tmp_path_factory):
 def test_a_signal_saves_the_chunk_exits_and_resume_gives_the_uninterrupted_run(
     environment, uninterrupted, tmp_path, signum, status
 ):
-    process = start(environment, tmp_path)
-    wait_until(has_checkpoint(tmp_path, 3), process)
+    process = start(environment, tmp_path, code=PACED_MAIN)
+    wait_until(has_checkpoint(tmp_path, STALL_AT), process)
     process.send_signal(signum)
     code, err = finish(process)
     assert code == status, err[-2000:]
