@@ -35,7 +35,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from bippo_jax.envs import default_backend
+from bippo_jax.envs import default_backend, is_playground, playground_task
 
 WARMUP_EPOCHS = 2  # Brax's epochs that include compilation (see above)
 
@@ -78,6 +78,12 @@ PUBLISHED_HALFCHEETAH = dict(
 )
 
 
+def steps_per_update(brax: dict[str, Any]) -> int:
+    """Env steps in one of Brax's updates: ``batch_size · num_minibatches`` sequences of
+    ``unroll_length`` steps."""
+    return brax["batch_size"] * brax["num_minibatches"] * brax["unroll_length"]
+
+
 def matching_overrides(env: str, brax: dict[str, Any], eval_every: int, preset: str = "gpu") -> dict[str, Any]:
     """Our config overrides laid out as Brax's settings ``brax`` lay out its samples.
 
@@ -89,9 +95,9 @@ def matching_overrides(env: str, brax: dict[str, Any], eval_every: int, preset: 
     PPO choices, whose entropy cost and sequences of Brax's unroll are then taken too).
     Evaluated as Brax evaluates: fresh envs, one full episode each, sampled actions.
     """
-    steps_per_update = brax["unroll_length"] * brax["batch_size"] * brax["num_minibatches"]
-    if steps_per_update % brax["num_envs"]:
-        raise ValueError(f"Brax's {steps_per_update} steps per update do not split over {brax['num_envs']} envs")
+    per_update = steps_per_update(brax)
+    if per_update % brax["num_envs"]:
+        raise ValueError(f"Brax's {per_update} steps per update do not split over {brax['num_envs']} envs")
     overrides = dict(
         preset=preset,
         env=env,
@@ -99,7 +105,7 @@ def matching_overrides(env: str, brax: dict[str, Any], eval_every: int, preset: 
         action_repeat=brax["action_repeat"],
         total_steps=brax["num_timesteps"],
         num_envs=brax["num_envs"],
-        unroll_length=steps_per_update // brax["num_envs"],
+        unroll_length=per_update // brax["num_envs"],
         num_minibatches=brax["num_minibatches"],
         advantage_horizon=brax["unroll_length"],  # Brax computes GAE within each unroll
         gamma=brax["discounting"],
@@ -135,13 +141,10 @@ def reference_env(env_name: str) -> tuple[Any, dict[str, Any]]:
     (``impl="jax"``, as ``bippo_jax.envs`` makes it), wrapped by Playground's own
     ``wrap_for_brax_training``, the way Playground trains it.
     """
-    from bippo_jax.config import PLAYGROUND_PREFIX
+    if is_playground(env_name):
+        env = playground_task(env_name)
+        from mujoco_playground import wrapper
 
-    if env_name.startswith(PLAYGROUND_PREFIX):
-        from mujoco_playground import registry, wrapper
-
-        task = env_name.removeprefix(PLAYGROUND_PREFIX)
-        env = registry.dm_control_suite.load(task, config_overrides={"impl": "jax"})
         return env, {"wrap_env_fn": wrapper.wrap_for_brax_training}
     from brax import envs
 

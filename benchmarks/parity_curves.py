@@ -47,12 +47,12 @@ SETTINGS = {
 TINY = dict(num_envs=8, batch_size=8, unroll_length=4, num_minibatches=2, num_updates_per_batch=1, num_eval_envs=4)
 
 
-def brax_settings(task: str, steps: int | None, num_evals: int, tiny: bool = False) -> dict:
+def brax_settings(task: str, steps: int, num_evals: int, tiny: bool = False) -> dict:
     """Brax's ``train`` arguments: the task's published settings with ``steps`` (rounded so
     that every one of the ``num_evals − 1`` epochs holds whole updates) and ``num_evals``."""
     settings = {**SETTINGS.get(task, brax_ppo.PUBLISHED_ANT), **(TINY if tiny else {})}
-    per_update = settings["batch_size"] * settings["unroll_length"] * settings["num_minibatches"]
-    updates_per_epoch = max(1, round((steps or 20_000_000) / ((num_evals - 1) * per_update)))
+    per_update = brax_ppo.steps_per_update(settings)
+    updates_per_epoch = max(1, round(steps / ((num_evals - 1) * per_update)))
     if tiny:
         settings["episode_length"] = 50
     return {**settings, "num_timesteps": updates_per_epoch * (num_evals - 1) * per_update, "num_evals": num_evals}
@@ -60,8 +60,7 @@ def brax_settings(task: str, steps: int | None, num_evals: int, tiny: bool = Fal
 
 def epoch_updates(settings: dict) -> int:
     """Updates between two of Brax's evaluations (its ``num_training_steps_per_epoch``)."""
-    per_update = settings["batch_size"] * settings["unroll_length"] * settings["num_minibatches"]
-    return settings["num_timesteps"] // ((settings["num_evals"] - 1) * per_update)
+    return settings["num_timesteps"] // ((settings["num_evals"] - 1) * brax_ppo.steps_per_update(settings))
 
 
 def run_ours(task: str, settings: dict, seeds: int) -> tuple[list[dict], dict]:
@@ -105,6 +104,12 @@ def run_brax(task: str, settings: dict, seeds: int) -> tuple[list[dict], list[di
     return rows, runs
 
 
+def shared_steps(rows: list[dict]) -> list[int]:
+    """The env steps at which both sides evaluated, in order."""
+    ours, brax = ({r["env_steps"] for r in rows if r["impl"] == impl} for impl in ("ours", "brax"))
+    return sorted(ours & brax)
+
+
 def gap(rows: list[dict]) -> list[dict]:
     """Per env step that both sides evaluated: means, ours − Brax [bootstrap 95%] and a rank test."""
     from scipy.stats import mannwhitneyu
@@ -113,7 +118,7 @@ def gap(rows: list[dict]) -> list[dict]:
     for r in rows:
         by.setdefault((r["env_steps"], r["impl"]), []).append(r["eval_reward"])
     out = []
-    for step in sorted({s for s, impl in by if impl == "ours"} & {s for s, impl in by if impl == "brax"}):
+    for step in shared_steps(rows):
         ours, brax = by[(step, "ours")], by[(step, "brax")]
         difference, low, high, verdict = stats.difference(ours, brax)
         p = float(mannwhitneyu(ours, brax, alternative="two-sided").pvalue) if len(ours) > 1 < len(brax) else math.nan
@@ -134,9 +139,7 @@ def gap(rows: list[dict]) -> list[dict]:
 
 def late_gap(rows: list[dict]) -> dict:
     """Each seed's mean over the last third of the shared checkpoints, ours − Brax, as ``gap`` rows."""
-    steps = sorted(
-        {r["env_steps"] for r in rows if r["impl"] == "ours"} & {r["env_steps"] for r in rows if r["impl"] == "brax"}
-    )
+    steps = shared_steps(rows)
     late = set(steps[-max(1, len(steps) // 3) :])
     per_seed = {}
     for r in rows:
@@ -203,7 +206,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.seeds < 1 or args.num_evals < brax_ppo.WARMUP_EPOCHS + 2:
         parser.error(f"--seeds must be >= 1 and --num-evals >= {brax_ppo.WARMUP_EPOCHS + 2}")
     task = "inverted_pendulum" if args.tiny else args.task
-    settings = brax_settings(task, args.steps if args.steps or not args.tiny else 1, args.num_evals, args.tiny)
+    steps = args.steps or (1 if args.tiny else 20_000_000)  # tiny: one update an epoch
+    settings = brax_settings(task, steps, args.num_evals, args.tiny)
     summary = {**report.run_header(), "task": task, "seeds": args.seeds, "brax_settings": settings}
     rows = []
     if "ours" in args.only:

@@ -105,15 +105,23 @@ def is_playground(name: str) -> bool:
     return name.startswith(PLAYGROUND_PREFIX)
 
 
-def _make_playground(name: str, episode_length: int, action_repeat: int) -> Env:
-    """Playground's DM Control Suite task ``playground:<Task>``, wrapped for training."""
+def playground_task(name: str):
+    """Playground's DM Control Suite task ``playground:<Task>`` on MJX's JAX implementation,
+    unwrapped (``_make_playground`` wraps it for our trainer, Brax's trainer wraps it itself)."""
     try:
         with contextlib.redirect_stdout(io.StringIO()):  # its Warp import notice, as above
-            from mujoco_playground import registry, wrapper
+            from mujoco_playground import registry
     except ImportError:
         raise ImportError(f"env={name!r} needs MuJoCo Playground: {install_line('playground', 'playground')}") from None
     task = name.removeprefix(PLAYGROUND_PREFIX)
-    env = registry.dm_control_suite.load(task, config_overrides={"impl": "jax"})  # MJX on JAX, not Warp
+    return registry.dm_control_suite.load(task, config_overrides={"impl": "jax"})  # MJX on JAX, not Warp
+
+
+def _make_playground(name: str, episode_length: int, action_repeat: int) -> Env:
+    """Playground's DM Control Suite task ``playground:<Task>``, wrapped for training."""
+    from mujoco_playground import wrapper
+
+    env = playground_task(name)
     return wrapper.wrap_for_brax_training(env, episode_length=episode_length, action_repeat=action_repeat)
 
 

@@ -333,14 +333,13 @@ def make_protocol(
         # With a shorter last chunk every chunk runs eval_every update slots, of which the
         # last chunk fills `rest`: one compiled update (and evaluation) serves them all.
         num_active = jnp.minimum(every, config.num_updates - index * every) if rest else None
+        active = jnp.arange(every) < (every if num_active is None else num_active)  # the slots that ran
         if select_by == "update":
             (state, best), metrics = scan_updates(keeping_best, (carry.state, carry.best), every, None, num_active)
-            active = jnp.arange(every) < (every if num_active is None else num_active)
             score = jnp.max(jnp.where(active, metrics["episode_return"], -jnp.inf))
             return ProtocolCarry(state, best), ChunkRecord(metrics, score, state.update)
         state, metrics = trainer.run(carry.state, every, None, num_active)
         if select_by == "training":  # the chunk's active updates' training returns
-            active = jnp.arange(every) < (every if num_active is None else num_active)
             score = jnp.sum(jnp.where(active, metrics["episode_return"], 0.0)) / jnp.sum(active)
         else:
             score = evaluate(

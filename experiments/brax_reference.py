@@ -54,6 +54,7 @@ import numpy as np
 # bippo_jax before any JAX computation: its import sizes XLA's CPU thread pool.
 from benchmarks import brax_ppo, report
 from bippo_jax.config import PLAYGROUND_PREFIX, make_config, parse_overrides
+from bippo_jax.envs import is_playground
 from bippo_jax.run_io import Progress, best_episode_return
 from bippo_jax.train import make_train
 
@@ -111,7 +112,7 @@ def brax_settings(args: argparse.Namespace) -> dict:
     """Brax's PPO settings: the published ones for ``args.env`` (Playground's for
     ``playground:<Task>``, ``brax_ppo.playground_settings``; Brax's Ant settings otherwise),
     with the sizes given on the command line on top."""
-    if args.env.startswith(PLAYGROUND_PREFIX):
+    if is_playground(args.env):
         base = brax_ppo.playground_settings(args.env.removeprefix(PLAYGROUND_PREFIX))
     else:
         base = {**brax_ppo.PUBLISHED_ANT, "num_timesteps": 10_000_000, "num_evals": 10}

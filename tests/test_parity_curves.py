@@ -55,8 +55,8 @@ def test_the_settings_hold_whole_updates_in_every_epoch():
     assert settings["num_timesteps"] % (20 * per_update) == 0
     assert abs(settings["num_timesteps"] - 20_000_000) <= 10 * per_update
     assert epoch_updates(settings) == settings["num_timesteps"] // (20 * per_update)
-    assert brax_settings("halfcheetah", None, 21)["discounting"] == brax_ppo.PUBLISHED_HALFCHEETAH["discounting"]
-    assert brax_settings("hopper", None, 21)["discounting"] == brax_ppo.PUBLISHED_ANT["discounting"]
+    assert brax_settings("halfcheetah", 20_000_000, 21)["discounting"] == brax_ppo.PUBLISHED_HALFCHEETAH["discounting"]
+    assert brax_settings("hopper", 20_000_000, 21)["discounting"] == brax_ppo.PUBLISHED_ANT["discounting"]
 
 
 @pytest.mark.slow  # compiles our vmapped trainer and Brax's twice
