@@ -6,9 +6,13 @@
 #   GIT_COMMIT=$(git rev-parse --short HEAD) TASK=hopper METHODS=bi,ei,ppo bash experiments/gpu_call.sh
 # Needs brax, mujoco-mjx and distrax as wheels in .whl (benchmarks/README.md, "On the GPU"); writes into OUT_DIR (default /tmp/out).
 # To carry paused programs to another machine: STATE_OUT=1 writes /tmp/sweep_state into OUT_DIR
-# after the job as sweep_state.tgz.part* (<= 15 MB each); STATE_IN=DIR unpacks, before the job,
+# after the job as sweep_state.tgz.part* (<= 15 MB each: few files, as few come back); a call
+# carries at most 64 MiB, so split it by program before carrying it (one archive each:
+# tar czf hopper_bi.tgz sweep_state/hopper_bi); STATE_IN=DIR unpacks, before the job,
 # every DIR/*.tgz and every DIR/*.tgz.part* group (joined in name order) into /tmp, keeping
 # files already there (tar --skip-old-files), so a state newer than the carried one stays.
+# MPS=1 starts CUDA's Multi-Process Service daemon (if it is not running) so that the programs'
+# kernels run on the device at the same time instead of taking turns (results/paper_layout_grid_hopper).
 set -u
 OUT_DIR=${OUT_DIR:-/tmp/out}
 mkdir -p "$OUT_DIR"
@@ -31,6 +35,11 @@ if [ -n "${STATE_IN:-}" ]; then
     cat "$STATE_IN/$archive"* | tar xzf - -C /tmp --skip-old-files && echo "unpacked $archive" || exit 1
   done
 fi
+if [ "${MPS:-0}" = 1 ]; then
+  if pgrep -x nvidia-cuda-mps-control > /dev/null; then echo "MPS: running"
+  elif command -v nvidia-cuda-mps-control > /dev/null; then nvidia-cuda-mps-control -d && echo "MPS: started"
+  else echo "MPS: nvidia-cuda-mps-control not found; the programs take turns"; fi
+fi | tee -a "$OUT_DIR/timeline.txt"
 T0=$(date +%s)
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT_DIR/card.txt"
 timeout $(( PAUSE + 60 )) python3 -u -m experiments.sweep --tasks "$TASK" --methods "$METHODS" --seeds "$SEEDS" \
