@@ -37,9 +37,15 @@ if [ -n "${STATE_IN:-}" ]; then
 fi
 if [ "${MPS:-0}" = 1 ]; then
   if pgrep -x nvidia-cuda-mps-control > /dev/null; then echo "MPS: running"
-  elif command -v nvidia-cuda-mps-control > /dev/null; then nvidia-cuda-mps-control -d && echo "MPS: started"
-  else echo "MPS: nvidia-cuda-mps-control not found; the programs take turns"; fi
-fi | tee -a "$OUT_DIR/timeline.txt"
+  elif command -v nvidia-cuda-mps-control > /dev/null && nvidia-cuda-mps-control -d; then
+    # A client that cannot start under the daemon would fail every program: check one first.
+    if python3 -c "import jax, jax.numpy as jnp; jnp.ones(2).sum().block_until_ready(); assert jax.default_backend() == 'gpu'"; then
+      echo "MPS: started"
+    else
+      echo quit | nvidia-cuda-mps-control; echo "MPS: a JAX client failed under it; stopped, the programs take turns"
+    fi
+  else echo "MPS: nvidia-cuda-mps-control not found or failed to start; the programs take turns"; fi
+fi 2>&1 | tee -a "$OUT_DIR/timeline.txt"
 T0=$(date +%s)
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT_DIR/card.txt"
 timeout $(( PAUSE + 60 )) python3 -u -m experiments.sweep --tasks "$TASK" --methods "$METHODS" --seeds "$SEEDS" \
