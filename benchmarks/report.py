@@ -16,6 +16,8 @@ from typing import Any
 
 import jax
 
+from bippo_jax import mjx_linesearch
+
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -45,7 +47,8 @@ def git_commit() -> str | None:
 
 def run_header() -> dict[str, Any]:
     """The fields every experiment summary starts with: UTC date, device kind, jax version,
-    commit, and XLA_FLAGS as the backends read them (they can change a program's speed).
+    commit, XLA_FLAGS as the backends read them and MJX's line-search form (both can change a
+    program's speed, ``bippo_jax.mjx_linesearch``).
 
     ``metadata`` below is the benchmarks' fuller record (library versions, platform, command).
     """
@@ -55,6 +58,7 @@ def run_header() -> dict[str, Any]:
         "jax": jax.__version__,
         "git_commit": git_commit(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "mjx_linesearch": mjx_linesearch.in_use(),
     }
 
 
@@ -80,6 +84,7 @@ def metadata(config: dict[str, Any]) -> dict[str, Any]:
         # the threefry lowering, the other of those defaults (a JAX option, not an XLA flag).
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "threefry_gpu_kernel_lowering": bool(jax.config.jax_threefry_gpu_kernel_lowering),
+        "mjx_linesearch": mjx_linesearch.in_use(),
         "config": config,
     }
 

@@ -29,7 +29,12 @@ from brax import envs as brax_envs
 from brax.envs.base import Env
 from brax.mjx import pipeline as mjx_pipeline
 
+from bippo_jax import mjx_linesearch
 from bippo_jax.config import PLAYGROUND_PREFIX, install_line
+
+# MJX's line search as a while loop that ends with the batch's last search: the same physics,
+# far fewer sequential iterations on a GPU (``bippo_jax.mjx_linesearch``).
+MJX_LINESEARCH = mjx_linesearch.install()
 
 # Our names -> Brax registry names (identical today; kept explicit so a Brax rename
 # breaks here, with a clear message, not deep in a trace).

@@ -49,6 +49,7 @@ SLOWEST_FIRST = (
     "test_kfac.py",
     "test_playground.py",
     "test_envs.py",
+    "test_mjx_linesearch.py",
 )
 
 

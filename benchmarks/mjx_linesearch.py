@@ -1,0 +1,132 @@
+"""MJX's line search as a while loop against MJX's scan: the same physics? how much faster?
+
+    python -m benchmarks.mjx_linesearch --task hopper --envs 64 --steps 300 --out linesearch.json
+
+Steps one task's batched env (``bippo_jax.envs.make_env``, auto-reset included) under uniform
+random actions, once with each line-search form (``bippo_jax.mjx_linesearch``), from the same
+keys, in one process: seconds per env step of each compiled rollout (the best of
+``--repeats``), whether the two trajectories (q, qd, reward, done) are bit-equal and their
+largest difference, and the histogram of line-search iterations per search under the while
+form (the scan form always pays ``opt.ls_iterations``; a batch's while loop pays its
+longest search).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import time
+
+import jax
+import numpy as np
+from mujoco.mjx._src import solver
+
+from benchmarks import report
+from bippo_jax import envs, mjx_linesearch
+
+
+def make_rollout(env, num_envs: int, num_steps: int):
+    """A jitted function key -> (q, qd, reward, done) per step, under uniform random actions."""
+
+    def rollout(key):
+        reset_key, action_key = jax.random.split(key)
+        keys = jax.random.key_data(jax.random.split(reset_key, num_envs))
+        actions = jax.random.uniform(action_key, (num_steps, num_envs, env.action_size), minval=-1, maxval=1)
+
+        def step(state, action):
+            state = env.step(state, action)
+            return state, (state.pipeline_state.q, state.pipeline_state.qd, state.reward, state.done)
+
+        return jax.lax.scan(step, env.reset(keys), actions)[1]
+
+    return jax.jit(rollout)
+
+
+def time_rollout(fn, key, repeats: int) -> tuple[float, float, tuple]:
+    """(compile + first run s, best run s, the outputs)."""
+    start = time.perf_counter()
+    out = jax.block_until_ready(fn(key))
+    first = time.perf_counter() - start
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn(key))
+        best = min(best, time.perf_counter() - start)
+    return first, best, out
+
+
+def iteration_counts(env, num_envs: int, num_steps: int, key) -> dict[int, int]:
+    """How many iterations each line search of the rollout took (while form), as a histogram."""
+    counts = collections.Counter()
+
+    def counted(cond_fun, body_fun, init_val, max_iter):
+        out = mjx_linesearch.while_loop_scan(cond_fun, body_fun, init_val, max_iter)
+        jax.debug.callback(lambda n: counts.update(np.asarray(n).ravel().tolist()), out.ls_iter)
+        return out
+
+    solver._while_loop_scan = counted
+    try:
+        jax.block_until_ready(make_rollout(env, num_envs, num_steps)(key))
+    finally:
+        mjx_linesearch.install()
+    return dict(sorted(counts.items()))
+
+
+def compare(task: str, num_envs: int, num_steps: int, repeats: int, seed: int = 0) -> dict:
+    env = envs.make_env(task)
+    key = jax.random.key(seed)
+    rows, outputs = {}, {}
+    for form in ("scan", "while"):
+        solver._while_loop_scan = mjx_linesearch.while_loop_scan if form == "while" else solver._mjx_while_loop_scan
+        try:
+            first, best, outputs[form] = time_rollout(make_rollout(env, num_envs, num_steps), key, repeats)
+        finally:
+            mjx_linesearch.install()
+        rows[form] = {"compile_and_first_s": first, "run_s": best, "s_per_env_step": best / num_steps}
+    diffs = {}
+    for name, a, b in zip(["q", "qd", "reward", "done"], outputs["scan"], outputs["while"], strict=True):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        diffs[name] = {"bit_equal": bool(np.array_equal(a, b)), "max_abs_diff": float(np.max(np.abs(a - b)))}
+    histogram = iteration_counts(env, num_envs, num_steps, key)
+    searches = sum(histogram.values())
+    return {
+        "task": task,
+        "num_envs": num_envs,
+        "num_steps": num_steps,
+        "ls_iterations": int(envs.mj_model(env).opt.ls_iterations),
+        "forms": rows,
+        "speedup": rows["scan"]["run_s"] / rows["while"]["run_s"],
+        "trajectories": diffs,
+        "ls_iterations_histogram": histogram,
+        "ls_iterations_mean": sum(k * v for k, v in histogram.items()) / max(searches, 1),
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="hopper")
+    parser.add_argument("--envs", type=int, default=64)
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(argv)
+    for key in ("envs", "steps", "repeats"):
+        if getattr(args, key) < 1:
+            parser.error(f"--{key}={getattr(args, key)}: expected a positive integer")
+    result = {**report.run_header(), **compare(args.task, args.envs, args.steps, args.repeats)}
+    for form, row in result["forms"].items():
+        print(f"{args.task} {form:5s}: {row['s_per_env_step'] * 1e3:.3f} ms an env step ({args.envs} envs)")
+    equal = all(d["bit_equal"] for d in result["trajectories"].values())
+    print(
+        f"while/scan speedup {result['speedup']:.2f}x; trajectories bit-equal: {equal}; "
+        f"line-search iterations mean {result['ls_iterations_mean']:.2f} of {result['ls_iterations']}"
+    )
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+    return result
+
+
+if __name__ == "__main__":
+    main()
