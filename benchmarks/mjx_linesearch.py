@@ -26,6 +26,12 @@ from benchmarks import report
 from bippo_jax import envs, mjx_linesearch
 
 
+def mjx_model(env):
+    """The MJX model the env steps (Brax's ``sys``, Playground's ``mjx_model``): its options
+    are the ones the solver reads (Brax sets Ant's after loading the MjModel)."""
+    return env.sys if hasattr(env, "sys") else env.mjx_model
+
+
 def make_rollout(env, num_envs: int, num_steps: int):
     """A jitted function key -> (q, qd, reward, done) per step, under uniform random actions."""
 
@@ -61,7 +67,7 @@ def iteration_counts(env, num_envs: int, num_steps: int, key) -> dict[int, int]:
     counts = collections.Counter()
 
     def counted(cond_fun, body_fun, init_val, max_iter):
-        out = mjx_linesearch.while_loop_scan(cond_fun, body_fun, init_val, max_iter)
+        out = mjx_linesearch.while_loop(cond_fun, body_fun, init_val, max_iter)
         jax.debug.callback(lambda n: counts.update(np.asarray(n).ravel().tolist()), out.ls_iter)
         return out
 
@@ -94,7 +100,7 @@ def compare(task: str, num_envs: int, num_steps: int, repeats: int, seed: int = 
         "task": task,
         "num_envs": num_envs,
         "num_steps": num_steps,
-        "ls_iterations": int(envs.mj_model(env).opt.ls_iterations),
+        "ls_iterations": int(mjx_model(env).opt.ls_iterations),
         "forms": rows,
         "speedup": rows["scan"]["run_s"] / rows["while"]["run_s"],
         "trajectories": diffs,

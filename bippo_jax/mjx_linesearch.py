@@ -14,8 +14,9 @@ program at the paper layout.
 
     x_{k+1} = body(x_k)  while  cond(x_k) and k < max_iter,
 
-as one ``lax.while_loop`` that ends when no environment of the batch is still searching (on
-Hopper with random actions most searches end within 3 iterations, the longest within 25:
+as one ``lax.while_loop`` (``while_loop``) that ends when no environment of the batch is
+still searching, wherever a search may take more than ``SCAN_UP_TO`` iterations (on Hopper
+with random actions most searches end within 3 iterations, the longest within 25:
 ``experiments/results/mjx_linesearch_cpu/``). Environments that finished early keep their
 value, as the scan's no-op branch keeps it, so the physics is the same computation: bit for
 bit on the CPU under XLA's default flags for every Brax task measured, to a rounding of the
@@ -39,8 +40,26 @@ VARIABLE = "BIPPO_JAX_MJX_LINESEARCH"
 CHOICES = ("while", "scan")
 
 
+# Up to this many iterations MJX's scan stays: Brax's Ant allows 4 line-search iterations, and
+# its env step took 8.0 ms as a while loop against 5.9 ms as MJX's scan (CPU, 64 envs,
+# results/mjx_linesearch_cpu/), a short fixed loop being cheaper than a loop's test.
+SCAN_UP_TO = 4
+
+
 def while_loop_scan(cond_fun, body_fun, init_val, max_iter: int):
-    """``body_fun`` applied while ``cond_fun`` holds, at most ``max_iter`` times (MJX's contract)."""
+    """MJX's ``_while_loop_scan`` contract: ``body_fun`` applied while ``cond_fun`` holds, at
+    most ``max_iter`` times; a ``while_loop`` past ``SCAN_UP_TO`` iterations, else MJX's scan."""
+    from mujoco.mjx._src import solver
+
+    if max_iter <= SCAN_UP_TO:  # MJX's own (install() keeps it; before that it is in place)
+        mjx_scan = getattr(solver, "_mjx_while_loop_scan", solver._while_loop_scan)
+        return mjx_scan(cond_fun, body_fun, init_val, max_iter)
+    return while_loop(cond_fun, body_fun, init_val, max_iter)
+
+
+def while_loop(cond_fun, body_fun, init_val, max_iter: int):
+    """``body_fun`` applied while ``cond_fun`` holds, at most ``max_iter`` times, as one
+    ``lax.while_loop`` (under ``vmap``: until no member's ``cond_fun`` holds)."""
 
     def cond(carry):
         value, count = carry

@@ -48,11 +48,14 @@ def test_the_loop_forms_agree_on_a_batch_stopping_at_different_iterations(max_it
             lambda s: s["x"] < lim, lambda s: {"x": 1.5 * s["x"] + 1.0, "steps": s["steps"] + 1}, state, max_iter
         )
 
-    ours = jax.jit(jax.vmap(lambda x0, lim: loop(mjx_linesearch.while_loop_scan, x0, lim)))(start, limit)
+    ours = jax.jit(jax.vmap(lambda x0, lim: loop(mjx_linesearch.while_loop, x0, lim)))(start, limit)
     theirs = jax.jit(jax.vmap(lambda x0, lim: loop(mjx_scan(), x0, lim)))(start, limit)
     np.testing.assert_array_equal(ours["x"], theirs["x"])
     np.testing.assert_array_equal(ours["steps"], theirs["steps"])
     assert int(ours["steps"][3]) == max_iter
+    primitives = str(jax.make_jaxpr(lambda x0, lim: loop(mjx_linesearch.while_loop_scan, x0, lim))(start[0], limit[0]))
+    # Short searches keep MJX's scan (faster for Brax's Ant, 4 iterations); longer ones loop.
+    assert ("scan" in primitives) == (max_iter <= mjx_linesearch.SCAN_UP_TO)
     assert int(ours["steps"][2]) == 0  # one that never searches keeps its value
 
 
