@@ -29,7 +29,8 @@ METHODS=${METHODS:-bi,ei,ppo,fa,bmi,dr,adr}
 SEEDS=${SEEDS:-5}
 LAYOUT=${LAYOUT:-paper}
 SELECT=${SELECT:-evaluation}  # or training, update: selection by training returns (no evaluations; results/selection_rule_cpu_hopper)
-NAME=${TASK//,/_}
+NAME=${NAME:-${TASK//,/_}}  # the out folder /tmp/sweep_$NAME and archive sweep_$NAME.tar.gz
+SWEEP_STATE=${SWEEP_STATE:-/tmp/sweep_state}  # another folder keeps a side experiment apart from the grid
 if [ -n "${STATE_IN:-}" ]; then
   for archive in $(ls "$STATE_IN" | sed -n 's/\(\.tgz\)\(\.part.*\)\{0,1\}$/\1/p' | sort -u); do
     cat "$STATE_IN/$archive"* | tar xzf - -C /tmp --skip-old-files && echo "unpacked $archive" || exit 1
@@ -49,13 +50,13 @@ fi 2>&1 | tee -a "$OUT_DIR/timeline.txt"
 T0=$(date +%s)
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT_DIR/card.txt"
 timeout $(( PAUSE + 60 )) python3 -u -m experiments.sweep --tasks "$TASK" --methods "$METHODS" --seeds "$SEEDS" \
-  --layout "$LAYOUT" --select-by "$SELECT" --exclusive-timing --state /tmp/sweep_state --pause-after "$PAUSE" --timeout $(( PAUSE + 50 )) \
+  --layout "$LAYOUT" --select-by "$SELECT" --exclusive-timing --state "$SWEEP_STATE" --pause-after "$PAUSE" --timeout $(( PAUSE + 50 )) \
   --out /tmp/sweep_$NAME --archive "$OUT_DIR/sweep_$NAME.tar.gz" > "$OUT_DIR/sweep.log" 2>&1
 echo "sweep rc $? at $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timeline.txt"
-du -sh /tmp/sweep_state | tee -a "$OUT_DIR/timeline.txt"
+du -sh "$SWEEP_STATE" | tee -a "$OUT_DIR/timeline.txt"
 grep -h -E "^\[|compile" /tmp/sweep_$NAME/*.log | grep -v WARNING | tail -n 40
 tail -n 15 "$OUT_DIR/sweep.log"
 if [ "${STATE_OUT:-0}" = 1 ]; then
-  (cd /tmp && tar czf - sweep_state | split -b 15000000 - "$OUT_DIR/sweep_state.tgz.part")
+  (cd "$(dirname "$SWEEP_STATE")" && tar czf - "$(basename "$SWEEP_STATE")" | split -b 15000000 - "$OUT_DIR/sweep_state.tgz.part")
   ls -la "$OUT_DIR"/sweep_state.tgz.part*
 fi

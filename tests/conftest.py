@@ -50,6 +50,7 @@ SLOWEST_FIRST = (
     "test_playground.py",
     "test_envs.py",
     "test_mjx_linesearch.py",
+    "test_physics_precision.py",
 )
 
 
