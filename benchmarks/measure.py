@@ -211,6 +211,24 @@ def trainer_config(sizes: Sizes, method: str, env: str, num_envs: int) -> Config
     return make_config({**layout, **overrides})
 
 
+def random_action_rollout(env, num_envs: int, num_steps: int, record: Callable = lambda state: state):
+    """A function key -> ``record(state)`` after each of ``num_steps`` steps of the batched env
+    (reset from the key's split) under uniform random actions in [-1, 1], stacked over steps."""
+
+    def rollout(key):
+        reset_key, action_key = jax.random.split(key)
+        keys = jax.random.key_data(jax.random.split(reset_key, num_envs))
+        actions = jax.random.uniform(action_key, (num_steps, num_envs, env.action_size), minval=-1, maxval=1)
+
+        def step(state, action):
+            state = env.step(state, action)
+            return state, record(state)
+
+        return jax.lax.scan(step, env.reset(keys), actions)[1]
+
+    return rollout
+
+
 def measure_ceiling(sizes: Sizes, env_name: str, num_envs: int, corrupt: bool) -> dict:
     env = make_env(env_name, default_backend(env_name), sizes.episode_length)
     obs_dim, action_dim = env_dims(env_name, sizes.episode_length)

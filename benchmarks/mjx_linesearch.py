@@ -22,7 +22,7 @@ import jax
 import numpy as np
 from mujoco.mjx._src import solver
 
-from benchmarks import report
+from benchmarks import measure, report
 from bippo_jax import envs, mjx_linesearch
 
 
@@ -32,21 +32,14 @@ def mjx_model(env):
     return env.sys if hasattr(env, "sys") else env.mjx_model
 
 
+def trajectory(state):
+    """What the two forms' rollouts are compared on, per step."""
+    return state.pipeline_state.q, state.pipeline_state.qd, state.reward, state.done
+
+
 def make_rollout(env, num_envs: int, num_steps: int):
     """A jitted function key -> (q, qd, reward, done) per step, under uniform random actions."""
-
-    def rollout(key):
-        reset_key, action_key = jax.random.split(key)
-        keys = jax.random.key_data(jax.random.split(reset_key, num_envs))
-        actions = jax.random.uniform(action_key, (num_steps, num_envs, env.action_size), minval=-1, maxval=1)
-
-        def step(state, action):
-            state = env.step(state, action)
-            return state, (state.pipeline_state.q, state.pipeline_state.qd, state.reward, state.done)
-
-        return jax.lax.scan(step, env.reset(keys), actions)[1]
-
-    return jax.jit(rollout)
+    return jax.jit(measure.random_action_rollout(env, num_envs, num_steps, trajectory))
 
 
 def time_rollout(fn, key, repeats: int) -> tuple[float, float, tuple]:
@@ -117,9 +110,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
-    for key in ("envs", "steps", "repeats"):
-        if getattr(args, key) < 1:
-            parser.error(f"--{key}={getattr(args, key)}: expected a positive integer")
+    report.require_positive(parser, args, "envs", "steps", "repeats")
     result = {**report.run_header(), **compare(args.task, args.envs, args.steps, args.repeats)}
     for form, row in result["forms"].items():
         print(f"{args.task} {form:5s}: {row['s_per_env_step'] * 1e3:.3f} ms an env step ({args.envs} envs)")

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks import report
+from benchmarks import measure, report
 from bippo_jax import envs
 
 PRECISIONS = ("default", "high", "highest")
@@ -30,20 +30,8 @@ PRECISIONS = ("default", "high", "highest")
 
 def collect_states(env, num_envs: int, num_steps: int, key):
     """Every state of a random-action rollout, stacked: a pytree with leading [steps · envs]."""
-
-    def rollout(key):
-        reset_key, action_key = jax.random.split(key)
-        keys = jax.random.key_data(jax.random.split(reset_key, num_envs))
-        actions = jax.random.uniform(action_key, (num_steps, num_envs, env.action_size), minval=-1, maxval=1)
-
-        def step(state, action):
-            state = env.step(state, action)
-            return state, state
-
-        return jax.lax.scan(step, env.reset(keys), actions)[1]
-
     with jax.default_matmul_precision("highest"):
-        states = jax.jit(rollout)(key)
+        states = jax.jit(measure.random_action_rollout(env, num_envs, num_steps))(key)
     return jax.tree.map(lambda x: x.reshape((num_steps * num_envs, *x.shape[2:])), states), num_steps * num_envs
 
 
@@ -62,7 +50,7 @@ def relative_errors(moved, reference, start) -> dict[str, float]:
     return {"median": float(np.median(ratio)), "p90": float(np.percentile(ratio, 90)), "max": float(np.max(ratio))}
 
 
-def measure(task: str, num_envs: int, num_steps: int, precisions: list[str], seed: int = 0) -> dict:
+def step_errors(task: str, num_envs: int, num_steps: int, precisions: list[str], seed: int = 0) -> dict:
     env = envs.make_env(task)
     key_states, key_actions = jax.random.split(jax.random.key(seed))
     states, count = collect_states(env, num_envs, num_steps, key_states)
@@ -92,10 +80,8 @@ def main(argv: list[str] | None = None) -> dict:
     unknown = [p for p in precisions if p not in PRECISIONS]
     if unknown:
         parser.error(f"--precisions: {','.join(unknown)} not among {', '.join(PRECISIONS)}")
-    for key in ("envs", "steps"):
-        if getattr(args, key) < 1:
-            parser.error(f"--{key}={getattr(args, key)}: expected a positive integer")
-    result = {**report.run_header(), **measure(args.task, args.envs, args.steps, precisions)}
+    report.require_positive(parser, args, "envs", "steps")
+    result = {**report.run_header(), **step_errors(args.task, args.envs, args.steps, precisions)}
     for precision, row in result["precisions"].items():
         print(
             f"{args.task} {precision:8s}: one step's error / its change, q median {row['q']['median']:.2e} "

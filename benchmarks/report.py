@@ -45,6 +45,13 @@ def git_commit() -> str | None:
     return os.environ.get("GIT_COMMIT") or _git("rev-parse", "HEAD")
 
 
+def require_positive(parser, args, *names: str) -> None:
+    """``parser.error`` naming the first of ``args.<name>`` that is below 1."""
+    for name in names:
+        if getattr(args, name) < 1:
+            parser.error(f"--{name}={getattr(args, name)}: expected a positive integer")
+
+
 def run_header() -> dict[str, Any]:
     """The fields every experiment summary starts with: UTC date, device kind, jax version,
     commit, XLA_FLAGS as the backends read them and MJX's line-search form (both can change a
