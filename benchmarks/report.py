@@ -16,8 +16,6 @@ from typing import Any
 
 import jax
 
-from bippo_jax import mjx_linesearch
-
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -45,6 +43,15 @@ def git_commit() -> str | None:
     return os.environ.get("GIT_COMMIT") or _git("rev-parse", "HEAD")
 
 
+def mjx_linesearch_in_use() -> str:
+    """MJX's line-search form this process steps its envs with (``bippo_jax.mjx_linesearch``);
+    importing ``bippo_jax.envs`` installs it, so a summary written before the first env is
+    made still names the form its programs use."""
+    from bippo_jax import envs, mjx_linesearch
+
+    return mjx_linesearch.in_use() if envs.MJX_LINESEARCH in mjx_linesearch.CHOICES else envs.MJX_LINESEARCH
+
+
 def require_positive(parser, args, *names: str) -> None:
     """``parser.error`` naming the first of ``args.<name>`` that is below 1."""
     for name in names:
@@ -65,7 +72,7 @@ def run_header() -> dict[str, Any]:
         "jax": jax.__version__,
         "git_commit": git_commit(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "mjx_linesearch": mjx_linesearch.in_use(),
+        "mjx_linesearch": mjx_linesearch_in_use(),
     }
 
 
@@ -91,7 +98,7 @@ def metadata(config: dict[str, Any]) -> dict[str, Any]:
         # the threefry lowering, the other of those defaults (a JAX option, not an XLA flag).
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "threefry_gpu_kernel_lowering": bool(jax.config.jax_threefry_gpu_kernel_lowering),
-        "mjx_linesearch": mjx_linesearch.in_use(),
+        "mjx_linesearch": mjx_linesearch_in_use(),
         "config": config,
     }
 

@@ -120,3 +120,9 @@ def test_the_benchmark_reports_equal_trajectories_and_the_iterations(tmp_path, c
     with pytest.raises(SystemExit):
         benchmark.main(["--steps", "0"])
     assert "--steps=0: expected a positive integer" in capsys.readouterr().err
+
+
+def test_run_summaries_name_the_form_before_any_env_is_made():
+    code = "import benchmarks.report as r; print(r.run_header()['mjx_linesearch'], r.metadata({})['mjx_linesearch'])"
+    assert run_python(code, None).stdout.split()[-2:] == ["while", "while"]
+    assert run_python(code, "scan").stdout.split()[-2:] == ["scan", "scan"]
