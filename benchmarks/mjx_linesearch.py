@@ -15,12 +15,10 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import time
 
 import jax
 import numpy as np
-from mujoco.mjx._src import solver
 
 from benchmarks import measure, report
 from bippo_jax import envs, mjx_linesearch
@@ -64,11 +62,8 @@ def iteration_counts(env, num_envs: int, num_steps: int, key) -> dict[int, int]:
         jax.debug.callback(lambda n: counts.update(np.asarray(n).ravel().tolist()), out.ls_iter)
         return out
 
-    solver._while_loop_scan = counted
-    try:
+    with mjx_linesearch.using(counted):
         jax.block_until_ready(make_rollout(env, num_envs, num_steps)(key))
-    finally:
-        mjx_linesearch.install()
     return dict(sorted(counts.items()))
 
 
@@ -76,12 +71,9 @@ def compare(task: str, num_envs: int, num_steps: int, repeats: int, seed: int = 
     env = envs.make_env(task)
     key = jax.random.key(seed)
     rows, outputs = {}, {}
-    for form in ("scan", "while"):
-        solver._while_loop_scan = mjx_linesearch.while_loop_scan if form == "while" else solver._mjx_while_loop_scan
-        try:
+    for form, loop in (("scan", mjx_linesearch.mjx_scan()), ("while", mjx_linesearch.while_loop_scan)):
+        with mjx_linesearch.using(loop):
             first, best, outputs[form] = time_rollout(make_rollout(env, num_envs, num_steps), key, repeats)
-        finally:
-            mjx_linesearch.install()
         rows[form] = {"compile_and_first_s": first, "run_s": best, "s_per_env_step": best / num_steps}
     diffs = {}
     for name, a, b in zip(["q", "qd", "reward", "done"], outputs["scan"], outputs["while"], strict=True):
@@ -119,9 +111,7 @@ def main(argv: list[str] | None = None) -> dict:
         f"while/scan speedup {result['speedup']:.2f}x; trajectories bit-equal: {equal}; "
         f"line-search iterations mean {result['ls_iterations_mean']:.2f} of {result['ls_iterations']}"
     )
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1)
+    report.write_summary(args.out, result)
     return result
 
 

@@ -16,7 +16,6 @@ step from the same state, relative to the size of that step's change:
 from __future__ import annotations
 
 import argparse
-import json
 
 import jax
 import jax.numpy as jnp
@@ -87,9 +86,7 @@ def main(argv: list[str] | None = None) -> dict:
             f"{args.task} {precision:8s}: one step's error / its change, q median {row['q']['median']:.2e} "
             f"max {row['q']['max']:.2e}; qd median {row['qd']['median']:.2e} max {row['qd']['max']:.2e}"
         )
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1)
+    report.write_summary(args.out, result)
     return result
 
 

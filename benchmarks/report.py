@@ -52,6 +52,13 @@ def mjx_linesearch_in_use() -> str:
     return mjx_linesearch.in_use() if envs.MJX_LINESEARCH in mjx_linesearch.CHOICES else envs.MJX_LINESEARCH
 
 
+def write_summary(path: str | None, summary: dict[str, Any]) -> None:
+    """A tool's summary as JSON at ``path`` (nothing without one)."""
+    if path:
+        with open(path, "w") as f:
+            json.dump(summary, f, indent=1)
+
+
 def require_positive(parser, args, *names: str) -> None:
     """``parser.error`` naming the first of ``args.<name>`` that is below 1."""
     for name in names:

@@ -31,6 +31,7 @@ program of the process, Brax's own trainer included when it runs in the same pro
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import os
 
@@ -49,11 +50,8 @@ SCAN_UP_TO = 4
 def while_loop_scan(cond_fun, body_fun, init_val, max_iter: int):
     """MJX's ``_while_loop_scan`` contract: ``body_fun`` applied while ``cond_fun`` holds, at
     most ``max_iter`` times; a ``while_loop`` past ``SCAN_UP_TO`` iterations, else MJX's scan."""
-    from mujoco.mjx._src import solver
-
-    if max_iter <= SCAN_UP_TO:  # MJX's own (install() keeps it; before that it is in place)
-        mjx_scan = getattr(solver, "_mjx_while_loop_scan", solver._while_loop_scan)
-        return mjx_scan(cond_fun, body_fun, init_val, max_iter)
+    if max_iter <= SCAN_UP_TO:
+        return mjx_scan()(cond_fun, body_fun, init_val, max_iter)
     return while_loop(cond_fun, body_fun, init_val, max_iter)
 
 
@@ -108,3 +106,23 @@ def in_use() -> str:
     from mujoco.mjx._src import solver
 
     return "while" if solver._while_loop_scan is while_loop_scan else "scan"
+
+
+def mjx_scan():
+    """MJX's own ``_while_loop_scan`` (kept by ``install()``; before it, the one in place)."""
+    from mujoco.mjx._src import solver
+
+    return getattr(solver, "_mjx_while_loop_scan", solver._while_loop_scan)
+
+
+@contextlib.contextmanager
+def using(loop):
+    """Programs traced inside run their line searches through ``loop`` (for comparisons:
+    ``mjx_scan()``, ``while_loop_scan`` or an instrumented one); ``install()`` again after."""
+    from mujoco.mjx._src import solver
+
+    solver._while_loop_scan = loop
+    try:
+        yield
+    finally:
+        install()

@@ -24,15 +24,11 @@ NUM_ENVS = 8
 NUM_STEPS = 60
 
 
-def mjx_scan():
-    return getattr(solver, "_mjx_while_loop_scan", solver._while_loop_scan)
-
-
 def test_envs_import_installs_the_while_loop():
     assert envs.MJX_LINESEARCH == "while"
     assert mjx_linesearch.in_use() == "while"
     assert solver._while_loop_scan is mjx_linesearch.while_loop_scan
-    assert mjx_scan() is not mjx_linesearch.while_loop_scan
+    assert mjx_linesearch.mjx_scan() is not mjx_linesearch.while_loop_scan
 
 
 @pytest.mark.parametrize("max_iter", [1, 4, 50])
@@ -49,7 +45,7 @@ def test_the_loop_forms_agree_on_a_batch_stopping_at_different_iterations(max_it
         )
 
     ours = jax.jit(jax.vmap(lambda x0, lim: loop(mjx_linesearch.while_loop, x0, lim)))(start, limit)
-    theirs = jax.jit(jax.vmap(lambda x0, lim: loop(mjx_scan(), x0, lim)))(start, limit)
+    theirs = jax.jit(jax.vmap(lambda x0, lim: loop(mjx_linesearch.mjx_scan(), x0, lim)))(start, limit)
     np.testing.assert_array_equal(ours["x"], theirs["x"])
     np.testing.assert_array_equal(ours["steps"], theirs["steps"])
     assert int(ours["steps"][3]) == max_iter
@@ -73,11 +69,8 @@ def test_hopper_steps_as_under_mjx_scan():
         return jax.lax.scan(step, env.reset(keys), actions)[1]
 
     ours = jax.jit(rollout)(keys, actions)  # traced with the while loop (installed at import)
-    solver._while_loop_scan = mjx_scan()
-    try:
+    with mjx_linesearch.using(mjx_linesearch.mjx_scan()):
         theirs = jax.jit(rollout)(keys, actions)
-    finally:
-        mjx_linesearch.install()
     assert mjx_linesearch.in_use() == "while"
     assert float(jnp.max(jnp.abs(ours[1]))) > 0.1  # it moved
     # Bit for bit under XLA's default CPU flags and these; another code generation may round
