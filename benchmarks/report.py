@@ -68,8 +68,10 @@ def require_positive(parser, args, *names: str) -> None:
 
 def run_header() -> dict[str, Any]:
     """The fields every experiment summary starts with: UTC date, device kind, jax version,
-    commit, XLA_FLAGS as the backends read them and MJX's line-search form (both can change a
-    program's speed, ``bippo_jax.mjx_linesearch``).
+    commit, XLA_FLAGS as the backends read them, MJX's line-search form (both can change a
+    program's speed, ``bippo_jax.mjx_linesearch``) and JAX's default matrix-product precision
+    (``JAX_DEFAULT_MATMUL_PRECISION``; "default" is TF32 on recent NVIDIA GPUs and float32 on
+    the CPU, so it changes a GPU run's numbers as well as its speed).
 
     ``metadata`` below is the benchmarks' fuller record (library versions, platform, command).
     """
@@ -80,6 +82,7 @@ def run_header() -> dict[str, Any]:
         "git_commit": git_commit(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "mjx_linesearch": mjx_linesearch_in_use(),
+        "matmul_precision": str(jax.config.jax_default_matmul_precision or "default"),
     }
 
 

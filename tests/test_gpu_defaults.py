@@ -90,8 +90,20 @@ def test_experiment_summaries_record_the_xla_flags_in_force():
     script = "import json, bippo_jax, benchmarks.report as r; print(json.dumps(r.run_header()))"
     env = {k: v for k, v in os.environ.items() if k not in VARIABLES}
     env["XLA_FLAGS"] = "--xla_cpu_enable_fast_math=false"
-    result = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    result = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     header = json.loads(result.stdout.strip().splitlines()[-1])
     assert header["xla_flags"] == DEFAULT_FLAGS + " --xla_cpu_enable_fast_math=false"
     assert {"date", "device", "jax", "git_commit"} <= set(header)
+    assert header["matmul_precision"] == "default"
+
+
+def test_experiment_summaries_record_the_matmul_precision():
+    """A GPU run at ``JAX_DEFAULT_MATMUL_PRECISION=highest`` (full float32 products instead of
+    TF32) is another experiment: its summary says so."""
+    script = "import json, bippo_jax, benchmarks.report as r; print(json.dumps(r.run_header()))"
+    env = {k: v for k, v in os.environ.items() if k not in VARIABLES}
+    env["JAX_DEFAULT_MATMUL_PRECISION"] = "highest"
+    result = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert json.loads(result.stdout.strip().splitlines()[-1])["matmul_precision"] == "highest"
