@@ -12,8 +12,8 @@ module turns those rows into, per task and training setting:
   mismatch_claims.csv       per test setting, BI against each method (reward: bi > m;
                             MSE: bi < m), and, per method, how much its reward falls from
                             the shortest to the longest burst against BI's (``bi degrades
-                            less than m``): the difference of seed means, its 95% interval
-                            and the verdict
+                            less than m``): the difference of seed means, its 95% interval,
+                            the verdict and the Mann–Whitney p-value (``rank_p``)
 
 Seeds are the unit: a run's value under a test setting is the mean over its executed
 episodes; methods are trained from their own seeds, so differences resample each method's
@@ -104,6 +104,7 @@ def claims(tests: list[dict]) -> list[dict]:
                 | dict(claim=claim, metric=metric)
                 | dict(test_mechanism=test_mech, test_eta=test_eta, test_burst_length=length)
                 | dict(difference=diff, ci_low=low, ci_high=high, verdict=verdict)
+                | dict(rank_p=stats.rank_test(ours, theirs))
             )
     values = per_seed(tests, "reward_mean")
     for training in sorted({_training(r) for r in tests}, key=str):
@@ -128,6 +129,7 @@ def claims(tests: list[dict]) -> list[dict]:
                 | dict(claim=f"bi degrades less than {method}", metric=f"reward drop L={short:g} to L={long:g}")
                 | dict(test_mechanism="burst", test_eta=training.eta, test_burst_length=long)
                 | dict(difference=diff, ci_low=low, ci_high=high, verdict=verdict)
+                | dict(rank_p=stats.rank_test(theirs, ours))
             )
     return out
 
@@ -190,8 +192,8 @@ def report_lines(found: list[dict]) -> list[str]:
     lines = [
         "## Training and testing differ (`mismatch_claims.csv`)",
         "",
-        "| task | trained under | claim | tested under | difference [95% CI] | verdict |",
-        "|---|---|---|---|---|---|",
+        "| task | trained under | claim | tested under | difference [95% CI] | verdict | rank p |",
+        "|---|---|---|---|---|---|---|",
     ]
     for c in found:
         train_length = "" if c.get("train_burst_length") is None else f" L={c['train_burst_length']:g}"
@@ -199,7 +201,8 @@ def report_lines(found: list[dict]) -> list[str]:
         length = "" if c["test_burst_length"] is None else f" L={c['test_burst_length']:g}"
         tested = f"{c['test_mechanism']} η={c['test_eta']:g}{length}"
         diff = f"{c['difference']:+.4g} [{c['ci_low']:+.4g}, {c['ci_high']:+.4g}]"
-        lines.append(f"| {c['task']} | {trained} | {c['claim']} ({c['metric']}) | {tested} | {diff} | {c['verdict']} |")
+        claim = f"{c['claim']} ({c['metric']})"
+        lines.append(f"| {c['task']} | {trained} | {claim} | {tested} | {diff} | {c['verdict']} | {c['rank_p']:.2g} |")
     return ["", *lines]
 
 

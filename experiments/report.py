@@ -18,7 +18,7 @@ Writes into DIR:
   table1.md       clean observations: maximum reward within the run's steps and steps to the
                   paper's threshold, for bi, ei, ppo, next to the paper's Table 1
   claims.csv      the paper's pairwise claims per task (task, claim, metric, difference,
-                  ci_low, ci_high, verdict): ``report.orderings``
+                  ci_low, ci_high, verdict, rank_p): ``report.orderings``
   tests.csv, mismatch_claims.csv, mismatch_<task>.png  with ``sweep --test``: the best
                   parameters under other corruptions (``experiments.mismatch``)
   report.md       setup, the tables above and the paper's orderings checked task by task
@@ -276,13 +276,27 @@ def table1(rows: list[dict], curves: list[dict], train_curves: list[dict] = ()) 
 PAPER_MSE_ORDER = (("bi", "ei"), ("ei", "fa"), ("bi", "fa"))
 
 
-def _per_seed_means(rows: list[dict], task: str, method: str, key: str) -> list[float]:
-    """Each seed's mean of ``key`` over the corrupted settings (η > 0), seeds in order."""
+def seed_values(rows: list[dict], key: str, setting: str = "corrupted") -> list[float]:
+    """One value of ``key`` per seed, seeds in order: with ``setting="corrupted"`` each seed's
+    mean over the settings with η > 0; ``"clean"`` the run of η = σ = 0; ``"ETA,SIGMA"`` the
+    run of that setting. Non-finite values are left out."""
+    if setting == "corrupted":
+        chosen = [r for r in rows if r["eta"] > 0]
+    else:
+        eta, sigma = (0.0, 0.0) if setting == "clean" else (float(v) for v in setting.split(","))
+        chosen = [r for r in rows if math.isclose(r["eta"], eta) and math.isclose(r["sigma"], sigma)]
     by_seed: dict[int, list[float]] = defaultdict(list)
-    for r in rows:
-        if r["task"] == task and r["method"] == method and r["eta"] > 0 and math.isfinite(r[key]):
+    for r in chosen:
+        if key not in r:
+            raise ValueError(f"key={key!r} is not a column of the rows; they have {sorted(r)}")
+        if math.isfinite(r[key]):
             by_seed[r["seed"]].append(r[key])
     return [float(np.mean(by_seed[s])) for s in sorted(by_seed)]
+
+
+def _per_seed_means(rows: list[dict], task: str, method: str, key: str) -> list[float]:
+    """Each seed's mean of ``key`` over the corrupted settings (η > 0), seeds in order."""
+    return seed_values([r for r in rows if r["task"] == task and r["method"] == method], key)
 
 
 def orderings(rows: list[dict]) -> list[dict]:
@@ -290,7 +304,8 @@ def orderings(rows: list[dict]) -> list[dict]:
     difference of the per-seed means, a bootstrap 95% interval over seeds and a verdict
     (``experiments.stats.difference``). Rewards: ``a > b`` holds when mean(a) − mean(b) is
     above 0; imputation MSE: ``a < b`` holds when mean(b) − mean(a) is above 0, the
-    difference then reported as mean(a) − mean(b) with its interval."""
+    difference then reported as mean(a) − mean(b) with its interval. ``rank_p``: the
+    two-sided Mann–Whitney p-value of the same per-seed means (``stats.rank_test``)."""
     out = []
     for task in sorted({r["task"] for r in rows}):
         claims = [(a, b, "reward_mean", f"{a} > {b}", 1.0) for a, b in PAPER_ORDER]
@@ -315,6 +330,7 @@ def orderings(rows: list[dict]) -> list[dict]:
                     ci_low=low,
                     ci_high=high,
                     verdict=verdict,
+                    rank_p=stats.rank_test(sa, sb),
                 )
             )
     return out
@@ -370,7 +386,7 @@ def write_all(out: str) -> None:
     figures += mismatch_figures
     table = table1(rows, curves, train_curves)
     order = orderings(rows)
-    claim_columns = ("task", "claim", "metric", "difference", "ci_low", "ci_high", "verdict")
+    claim_columns = ("task", "claim", "metric", "difference", "ci_low", "ci_high", "verdict", "rank_p")
     write_csv(os.path.join(out, "claims.csv"), [{k: o[k] for k in claim_columns} for o in order])
     lines = _report_lines(summary, programs, rows, table, order, execution, figures) + mismatch_lines
     with open(os.path.join(out, "report.md"), "w") as f:
@@ -454,14 +470,18 @@ def _report_lines(summary, programs, rows, table, order, execution, figures) -> 
         ]
     lines += ["## Programs", "", "```", *_short_table(summary, programs, rows), "```", ""]
     lines += [
-        "## The paper's claims (per-seed means over η > 0; difference a − b, bootstrap 95% interval over seeds)",
+        "## The paper's claims (per-seed means over η > 0; difference a − b, bootstrap 95% interval over seeds;"
+        " rank p: two-sided Mann–Whitney)",
         "",
     ]
     if order:
-        lines += ["| task | claim | metric | a | b | seeds | difference [95% CI] | verdict |", "|" + "---|" * 8]
+        lines += [
+            "| task | claim | metric | a | b | seeds | difference [95% CI] | verdict | rank p |",
+            "|" + "---|" * 9,
+        ]
         lines += [
             f"| {o['task']} | {o['claim']} | {o['metric']} | {o['a_mean']:.4g} | {o['b_mean']:.4g} | {o['seeds']} "
-            f"| {o['difference']:+.4g} [{o['ci_low']:+.4g}, {o['ci_high']:+.4g}] | {o['verdict']} |"
+            f"| {o['difference']:+.4g} [{o['ci_low']:+.4g}, {o['ci_high']:+.4g}] | {o['verdict']} | {o['rank_p']:.2g} |"
             for o in order
         ]
     else:

@@ -9,6 +9,10 @@ A run's seeds are the unit of replication: every interval resamples seeds with r
   are trained from their own seeds, so nothing pairs them), each resampled on its own, and
   the verdict: ``holds`` when the interval lies above 0, ``fails`` when below, else
   ``undecided``.
+- ``rank_test(a, b)``: the two-sided Mann–Whitney U test's p-value for two independent
+  samples of seeds (exact for small samples without ties), a second opinion that does not
+  assume the mean describes them: Hopper's seeds, for one, split into a group that learns
+  and one that does not.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from scipy import stats as scipy_stats
 
 RESAMPLES = 10_000
 LEVEL = 0.95
@@ -59,3 +64,13 @@ def verdict(low: float, high: float) -> str:
     if high < 0:
         return "fails"
     return "undecided"
+
+
+def rank_test(a: Sequence[float], b: Sequence[float]) -> float:
+    """The two-sided Mann–Whitney U p-value, P(|U − nm/2| ≥ |u − nm/2|) under "a and b come
+    from one distribution", U = #{(i, j): a_i > b_j} + ½·#{a_i = b_j}; SciPy's exact
+    distribution where it applies (small samples, no ties), else its normal approximation."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if len(a) == 0 or len(b) == 0:
+        raise ValueError("rank_test: both samples need at least one seed")
+    return float(scipy_stats.mannwhitneyu(a, b, alternative="two-sided").pvalue)

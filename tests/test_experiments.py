@@ -225,6 +225,8 @@ def test_orderings_give_each_claim_a_seed_bootstrap_interval_over_corrupted_sett
     assert found["bi > bmi"]["difference"] == pytest.approx(52.0 - 143.0 / 3)
     expected = stats.difference([50.5, 52.5, 54.5], [40.5, 58.5, 45.5])
     assert (found["bi > bmi"]["ci_low"], found["bi > bmi"]["ci_high"]) == pytest.approx(expected[1:3])
+    assert found["bi > bmi"]["rank_p"] == pytest.approx(stats.rank_test([50.5, 52.5, 54.5], [40.5, 58.5, 45.5]))
+    assert found["bi > fa"]["rank_p"] == pytest.approx(0.1)  # every fa seed above every bi seed: 2/C(6,3)
     mse_claim = found["bi < fa"]  # imputation MSE: lower is better
     assert mse_claim["metric"] == "imputation_mse" and mse_claim["verdict"] == "holds"
     assert mse_claim["difference"] == pytest.approx(0.01 - 0.05) and mse_claim["ci_high"] < 0
@@ -261,10 +263,10 @@ def test_report_writes_tables_and_figures_from_program_results(tmp_path):
         assert (tmp_path / name).stat().st_size > 0, name
     text = (tmp_path / "report.md").read_text()
     # one seed a method: the interval is the point itself
-    assert "| hopper | bi > fa | reward | 30 | 20 | 1/1 | +10 [+10, +10] | holds |" in text
+    assert "| hopper | bi > fa | reward | 30 | 20 | 1/1 | +10 [+10, +10] | holds | 1 |" in text
     claims = (tmp_path / "claims.csv").read_text().splitlines()
-    assert claims[0] == "task,claim,metric,difference,ci_low,ci_high,verdict"
-    assert "hopper,bi > fa,reward,10.0,10.0,10.0,holds" in claims
+    assert claims[0] == "task,claim,metric,difference,ci_low,ci_high,verdict,rank_p"
+    assert "hopper,bi > fa,reward,10.0,10.0,10.0,holds,1.0" in claims
     assert "| hopper | bi | 0.3 | 1 | 0.500 | 0.100 |" in text and "| hopper | fa | 0.3 | 1 | — (not measured)" in text
     assert "NOT FINITE" not in text
     assert not (tmp_path / "figB1_sampled_hopper.png").exists()  # no --sampled-episodes
@@ -422,6 +424,7 @@ def test_mismatch_claims_compare_bi_per_test_setting_and_its_drop_with_burst_len
     assert (drop["difference"], drop["ci_low"], drop["ci_high"], drop["verdict"]) == (50.0, 50.0, 50.0, "holds")
     long = found[("bi > fa", "burst", 100.0, "reward")]
     assert long["difference"] == 50.0 and long["verdict"] == "holds"
+    assert long["rank_p"] == pytest.approx(1 / 3)  # both bi seeds above both fa seeds: 2 of C(4, 2) splits
     assert found[("bi > fa", "burst", 1.0, "reward")]["verdict"] == "undecided"  # equal: the interval is [0, 0]
     assert found[("bi < fa", "burst", 1.0, "imputation_mse")]["verdict"] == "holds"
     assert found[("bi > fa", "dead", None, "reward")]["difference"] == 0.0
@@ -470,3 +473,43 @@ def test_sweep_parses_test_settings_and_refuses_bad_ones_by_name():
             sweep.parse_tests([bad])
     with pytest.raises(SystemExit):
         sweep.main(["--test", "dead:0.3:5", "--out", "/nonexistent/never-created"])
+
+
+def test_compare_reads_programs_and_tests_each_against_the_first(tmp_path, capsys):
+    """``experiments.compare``: one value per seed from each program (clean, one setting, or the
+    mean over η > 0), medians with intervals, and each program against the first."""
+    from experiments import compare, stats
+
+    def rows(method, clean, corrupted):
+        out = [dict(_row("hopper", method, 0.0, 0.0, s, 0.0), best_eval_reward=v) for s, v in enumerate(clean)]
+        for eta in (0.1, 0.3):
+            out += [
+                dict(_row("hopper", method, eta, 1.0, s, 0.0), best_eval_reward=v + eta)
+                for s, v in enumerate(corrupted)
+            ]
+        return out
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    _write_program(tmp_path / "a", "hopper", "ppo", rows("ppo", [1.0, 2.0, 3.0], [5.0, 6.0, 7.0]))
+    _write_program(tmp_path / "b", "hopper", "ppo", rows("ppo", [4.0, 5.0, 6.0, 7.0], [1.0, 1.0, 1.0]))
+    a, b = str(tmp_path / "a" / "hopper_ppo.json"), str(tmp_path / "b")
+    result = compare.main([a, b, "--label", "a", "--label", "b", "--threshold", "4", "--out", str(tmp_path / "c.json")])
+    assert result["samples"]["a"]["values"] == [1.0, 2.0, 3.0] and result["samples"]["b"]["median"] == 5.5
+    assert result["samples"]["b"]["at_or_above_threshold"] == 4
+    against = result["against_first"]["b"]
+    assert against["difference"] == pytest.approx(5.5 - 2.0) and against["verdict"] == "holds"
+    assert against["rank_p"] == pytest.approx(2 / 35)  # every b seed above every a seed: 2 of C(7, 3) splits
+    assert json.loads((tmp_path / "c.json").read_text())["against_first"]["b"]["rank_p"] == against["rank_p"]
+    assert "Mann–Whitney p = 0.057" in capsys.readouterr().out
+    corrupted = compare.main([a, b, "--setting", "corrupted"])
+    assert corrupted["samples"][a]["values"] == pytest.approx([5.2, 6.2, 7.2])  # (v + 0.1 + v + 0.3) / 2
+    assert compare.main([a, b, "--setting", "0.3,1"])["samples"][b]["values"] == pytest.approx([1.3] * 3)
+    assert against["rank_p"] == stats.rank_test([4.0, 5.0, 6.0, 7.0], [1.0, 2.0, 3.0])
+    _write_program(tmp_path / "b", "hopper", "bi", rows("bi", [1.0], [1.0]))
+    with pytest.raises(SystemExit, match="holds 2 programs"):
+        compare.main([a, b])
+    with pytest.raises(SystemExit, match="'nope' is not a column"):
+        compare.main([a, a, "--label", "x", "--label", "y", "--key", "nope"])
+    with pytest.raises(SystemExit):
+        compare.main([a, a])  # two programs need two distinct labels

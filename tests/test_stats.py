@@ -47,3 +47,37 @@ def test_intervals_are_reproducible_and_refuse_empty_samples():
         stats.interval([])
     with pytest.raises(ValueError, match="at least one seed"):
         stats.difference([], [1.0])
+
+
+def _enumerated_rank_p(a, b) -> float:
+    """The textbook exact test: every way of splitting the pooled seeds into groups of len(a)
+    and len(b), and the share whose U is at least as far from nm/2 as the observed one."""
+    import itertools
+
+    pooled = np.concatenate([a, b])
+
+    def u(x, y):
+        return sum((xi > yj) + 0.5 * (xi == yj) for xi in x for yj in y)
+
+    centre = len(a) * len(b) / 2
+    observed = abs(u(a, b) - centre)
+    splits = list(itertools.combinations(range(len(pooled)), len(a)))
+    extreme = 0
+    for picked in splits:
+        rest = [i for i in range(len(pooled)) if i not in picked]
+        extreme += abs(u(pooled[list(picked)], pooled[rest]) - centre) >= observed - 1e-12
+    return extreme / len(splits)
+
+
+@pytest.mark.parametrize(
+    "a, b",
+    [
+        ([3284.0, 2088.0, 1054.0, 427.0, 3286.0], [359.0, 3176.0, 1759.0, 960.0, 1182.0]),
+        ([3278.0, 3165.0, 3242.0, 3270.0, 1119.0], [359.0, 3176.0, 1759.0, 960.0, 1182.0]),
+        ([1.0, 2.0, 3.0], [4.0, 5.0, 6.0, 7.0]),
+    ],
+)
+def test_rank_test_equals_the_enumerated_exact_test(a, b):
+    assert stats.rank_test(a, b) == pytest.approx(_enumerated_rank_p(np.array(a), np.array(b)), abs=1e-12)
+    with pytest.raises(ValueError, match="at least one seed"):
+        stats.rank_test([], b)

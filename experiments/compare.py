@@ -1,0 +1,125 @@
+"""Two or more programs' seeds side by side: is one program's result different from another's?
+
+    python -m experiments.compare results/paper_layout_oracle/hopper_ppo.json \\
+        results/matmul_precision_h200_hopper/hopper_ppo.json --label cpu --label gpu_highest
+
+Each argument is a program's result (``<task>_<method>.json``, as ``experiments.sweep``
+writes it) or a sweep folder holding exactly one program of ``--task``/``--method``. A
+program gives one value per seed (``--key``, default ``best_eval_reward``):
+
+- ``--setting clean`` (the default): the run of η = 0, σ = 0;
+- ``--setting corrupted``: the seed's mean over the settings with η > 0 (the grid's claims);
+- ``--setting ETA,SIGMA``: the run of that setting.
+
+Every program after the first is compared with the first: the difference of seed means with
+its bootstrap 95% interval and verdict (``stats.difference``) and the two-sided Mann–Whitney
+p-value (``stats.rank_test``). The seeds of two programs are independent draws (a program
+draws its own, on each device), so nothing pairs them. ``--threshold X`` also counts the
+seeds at or above X. ``--out FILE.json`` keeps the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+from experiments import report, stats
+
+
+def load_program(path: str, task: str | None = None, method: str | None = None) -> dict:
+    """A program's result from its JSON, or the one program of (task, method) in a sweep folder."""
+    if os.path.isdir(path):
+        _, programs = report.load(path)
+        found = [p for p in programs if (task in (None, p["task"])) and (method in (None, p["method"]))]
+        if len(found) != 1:
+            names = ", ".join(p["name"] for p in programs) or "none"
+            raise SystemExit(
+                f"compare: {path} holds {len(found)} programs matching --task={task} --method={method} "
+                f"(programs there: {names}); name one"
+            )
+        return found[0]
+    with open(path) as f:
+        program = json.load(f)
+    if "rows" not in program:
+        raise SystemExit(f"compare: {path} is not a program's result (no 'rows'): a sweep's <task>_<method>.json")
+    return program
+
+
+def compare(samples: dict[str, list[float]], threshold: float | None = None) -> dict:
+    """Each sample's median and mean with intervals, and each later one against the first."""
+    out = dict(samples={}, against_first={})
+    for label, x in samples.items():
+        median, low, high = stats.interval(x, np.median)
+        entry = dict(values=x, median=median, median_low=low, median_high=high, mean=float(np.mean(x)))
+        if threshold is not None:
+            entry["at_or_above_threshold"] = int(sum(v >= threshold for v in x))
+        out["samples"][label] = entry
+    (first, base), *rest = samples.items()
+    for label, x in rest:
+        diff, low, high, verdict = stats.difference(x, base)
+        out["against_first"][label] = dict(
+            difference=diff, ci_low=low, ci_high=high, verdict=verdict, rank_p=stats.rank_test(x, base)
+        )
+    out["first"] = first
+    return out
+
+
+def lines(result: dict, key: str, setting: str, threshold: float | None) -> list[str]:
+    extra = f"  ≥ {threshold:g}" if threshold is not None else ""
+    out = [f"{key}, setting {setting}: per seed; median [bootstrap 95%]; mean{extra}"]
+    for label, s in result["samples"].items():
+        values = " ".join(f"{v:.4g}" for v in s["values"])
+        count = f"  {s['at_or_above_threshold']}/{len(s['values'])}" if threshold is not None else ""
+        out.append(
+            f"  {label:<20} {values:<40} {s['median']:.4g} [{s['median_low']:.4g}, {s['median_high']:.4g}]"
+            f"  {s['mean']:.4g}{count}"
+        )
+    for label, d in result["against_first"].items():
+        out.append(
+            f"  {label} − {result['first']}: {d['difference']:+.4g} [{d['ci_low']:+.4g}, {d['ci_high']:+.4g}] "
+            f"{d['verdict']}; Mann–Whitney p = {d['rank_p']:.2g}"
+        )
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("programs", nargs="+", help="program JSONs or sweep folders (the first is the baseline)")
+    parser.add_argument("--label", action="append", help="a name per program (default: its path)")
+    parser.add_argument("--task", help="the task, for a sweep folder of several programs")
+    parser.add_argument("--method", help="the method, for a sweep folder of several programs")
+    parser.add_argument("--key", default="best_eval_reward", help="a column of the rows (default best_eval_reward)")
+    parser.add_argument("--setting", default="clean", help="clean, corrupted or ETA,SIGMA (default clean)")
+    parser.add_argument("--threshold", type=float, help="also count the seeds at or above this value")
+    parser.add_argument("--out", help="write the numbers as JSON")
+    args = parser.parse_args(argv)
+    if len(args.programs) < 2:
+        parser.error("give at least two programs to compare")
+    labels = args.label or args.programs
+    if len(labels) != len(args.programs) or len(set(labels)) != len(labels):
+        parser.error(f"--label: give one distinct label per program ({len(args.programs)}), got {args.label}")
+    if args.setting not in ("clean", "corrupted") and len(args.setting.split(",")) != 2:
+        parser.error(f"--setting={args.setting!r}: expected clean, corrupted or ETA,SIGMA (e.g. 0.3,1)")
+    samples = {}
+    for label, path in zip(labels, args.programs, strict=True):
+        try:
+            values = report.seed_values(load_program(path, args.task, args.method)["rows"], args.key, args.setting)
+        except ValueError as error:
+            raise SystemExit(f"compare: {path}: {error}") from None
+        if not values:
+            raise SystemExit(f"compare: {path} has no finite {args.key} in setting {args.setting}")
+        samples[label] = values
+    result = compare(samples, args.threshold) | dict(key=args.key, setting=args.setting, programs=args.programs)
+    print("\n".join(lines(result, args.key, args.setting, args.threshold)))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+    return result
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
