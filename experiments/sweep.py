@@ -2,7 +2,7 @@
 
     python -m experiments.sweep --tasks ant,halfcheetah,hopper --seeds 5 --out /tmp/sweep --archive /tmp/sweep.tar.gz
     python -m experiments.sweep --tiny --out /tmp/sweep_tiny       # the CPU check: tiny sizes
-    python -m experiments.sweep --report /tmp/sweep                # redraw figures and tables only
+    python -m experiments.sweep --out /tmp/sweep --report          # redraw figures and tables only
 
 For every (task, method), **one compiled program** trains and evaluates all of its runs at
 once: ``bippo_jax.evaluate.make_protocol`` vmapped over (η, σ, seed) — by default
