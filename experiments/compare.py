@@ -50,7 +50,8 @@ def load_program(path: str, task: str | None = None, method: str | None = None) 
 
 
 def compare(samples: dict[str, list[float]], threshold: float | None = None) -> dict:
-    """Each sample's median and mean with intervals, and each later one against the first."""
+    """Each sample's median with its bootstrap interval and its mean (and how many seeds reach
+    ``threshold``), and each later sample against the first."""
     out = dict(samples={}, against_first={})
     for label, x in samples.items():
         median, low, high = stats.interval(x, np.median)
@@ -69,6 +70,7 @@ def compare(samples: dict[str, list[float]], threshold: float | None = None) -> 
 
 
 def lines(result: dict, key: str, setting: str, threshold: float | None) -> list[str]:
+    """``compare``'s result as the printed table: a row per sample, then a line per comparison."""
     extra = f"  ≥ {threshold:g}" if threshold is not None else ""
     out = [f"{key}, setting {setting}: per seed; median [bootstrap 95%]; mean{extra}"]
     for label, s in result["samples"].items():
