@@ -69,10 +69,11 @@ def compare(samples: dict[str, list[float]], threshold: float | None = None) -> 
     return out
 
 
-def lines(result: dict, key: str, setting: str, threshold: float | None) -> list[str]:
-    """``compare``'s result as the printed table: a row per sample, then a line per comparison."""
+def lines(result: dict) -> list[str]:
+    """``main``'s result as the printed table: a row per sample, then a line per comparison."""
+    threshold = result["threshold"]
     extra = f"  ≥ {threshold:g}" if threshold is not None else ""
-    out = [f"{key}, setting {setting}: per seed; median [bootstrap 95%]; mean{extra}"]
+    out = [f"{result['key']}, setting {result['setting']}: per seed; median [bootstrap 95%]; mean{extra}"]
     for label, s in result["samples"].items():
         values = " ".join(f"{v:.4g}" for v in s["values"])
         count = f"  {s['at_or_above_threshold']}/{len(s['values'])}" if threshold is not None else ""
@@ -115,8 +116,10 @@ def main(argv: list[str] | None = None) -> dict:
         if not values:
             raise SystemExit(f"compare: {path} has no finite {args.key} in setting {args.setting}")
         samples[label] = values
-    result = compare(samples, args.threshold) | dict(key=args.key, setting=args.setting, programs=args.programs)
-    print("\n".join(lines(result, args.key, args.setting, args.threshold)))
+    result = compare(samples, args.threshold) | dict(
+        key=args.key, setting=args.setting, threshold=args.threshold, programs=args.programs
+    )
+    print("\n".join(lines(result)))
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=1)
