@@ -13,7 +13,6 @@ longest search).
 
 from __future__ import annotations
 
-import argparse
 import collections
 import time
 
@@ -95,12 +94,8 @@ def compare(task: str, num_envs: int, num_steps: int, repeats: int, seed: int = 
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", default="hopper")
-    parser.add_argument("--envs", type=int, default=64)
-    parser.add_argument("--steps", type=int, default=300)
+    parser = report.env_tool_parser(__doc__, envs=64, steps=300)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     report.require_positive(parser, args, "envs", "steps", "repeats")
     result = {**report.run_header(), **compare(args.task, args.envs, args.steps, args.repeats)}

@@ -15,8 +15,6 @@ step from the same state, relative to the size of that step's change:
 
 from __future__ import annotations
 
-import argparse
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -68,12 +66,8 @@ def step_errors(task: str, num_envs: int, num_steps: int, precisions: list[str],
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", default="hopper")
-    parser.add_argument("--envs", type=int, default=256)
-    parser.add_argument("--steps", type=int, default=200)
+    parser = report.env_tool_parser(__doc__, envs=256, steps=200)
     parser.add_argument("--precisions", default=",".join(PRECISIONS))
-    parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     precisions = [p for p in args.precisions.split(",") if p]
     unknown = [p for p in precisions if p not in PRECISIONS]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import datetime
 import functools
 import importlib.metadata
@@ -57,6 +58,17 @@ def write_summary(path: str | None, summary: dict[str, Any]) -> None:
     if path:
         with open(path, "w") as f:
             json.dump(summary, f, indent=1)
+
+
+def env_tool_parser(doc: str, envs: int, steps: int) -> argparse.ArgumentParser:
+    """The arguments of a tool that steps one task's batched env: ``--task``, ``--envs``,
+    ``--steps`` (defaults ``envs``, ``steps``) and ``--out`` (the summary's JSON)."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--task", default="hopper")
+    parser.add_argument("--envs", type=int, default=envs)
+    parser.add_argument("--steps", type=int, default=steps)
+    parser.add_argument("--out", default=None)
+    return parser
 
 
 def require_positive(parser, args, *names: str) -> None:
