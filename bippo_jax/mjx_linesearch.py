@@ -7,8 +7,8 @@ a form written so that reverse-mode autodiff can pass through the solver. Under 
 batch of environments) that ``cond`` becomes a select which computes ``body`` at every step,
 so each solver iteration costs all ``opt.ls_iterations`` line-search iterations: 50, MuJoCo's
 default, for Brax's Hopper, Walker2d, HalfCheetah, the two pendulums and Reacher (Brax sets 4
-for Ant). On a GPU those are sequential small kernels, the latency that bounds a training
-program at the paper layout.
+for Ant). On the CPU those iterations are serial work; on an H200 the 50-iteration scan
+measured as fast as the while loop below at 64 envs (``experiments/results/mjx_linesearch_h200/``).
 
 ``while_loop_scan`` computes the same sequence,
 
