@@ -47,9 +47,9 @@ in a program cost little extra wall time. Programs side by side take turns on th
 rather than overlap (H200, 2026-12-24, ``results/paper_layout_grid_hopper/``: Hopper's oracle
 took 26.5 s a chunk alone and ~160 s beside four other programs), so a grid costs about the
 sum of its programs' times alone: more runs in one program are cheap, more programs are not.
-MJX's line search is a part of that latency: it computed all 50 of its iterations under
-``vmap``, and ``bippo_jax.mjx_linesearch`` now stops it with the batch's last search (its
-gain on the CPU: ``results/mjx_linesearch_cpu/``; on the GPU: ``README.md``, "Next runs" 0b).
+MJX's line search computes all 50 of its iterations under ``vmap``; ``bippo_jax.mjx_linesearch``
+stops it with the batch's last search, which is faster on the CPU (``results/mjx_linesearch_cpu/``)
+but not on the GPU, where that latency lies elsewhere (``results/mjx_linesearch_h200/``).
 A program's result is written as soon as its grid is done, before its timings.
 
 A grid longer than one GPU job (10 minutes): ``--state DIR --pause-after S`` saves each
