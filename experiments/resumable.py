@@ -72,6 +72,17 @@ def _same(a: Any, b: Any) -> bool:
     return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # tuples and lists alike
 
 
+def saved_pace(meta: dict[str, Any], device_kind: str) -> float | None:
+    """The seconds of the saved grid's last chunk, if it ran on ``device_kind``; else None.
+
+    A pace from another kind of device says nothing about this one (a 2-core CPU's chunk of
+    20 minutes would keep an H200, where it takes a minute, from starting any), so the first
+    chunk after such a resume starts unless the deadline has passed, as a fresh grid's does.
+    States saved before the device was recorded count as another kind.
+    """
+    return meta["chunk_s"] if meta.get("device") == device_kind else None
+
+
 def run_grid(
     protocol: Protocol,
     keys: jax.Array,
@@ -84,6 +95,7 @@ def run_grid(
     turn: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext,
     log: Callable[[str], None] = lambda message: None,
     clock: Callable[[], float] = time.time,
+    device_kind: str | None = None,
 ) -> GridRun:
     """``protocol`` vmapped over the runs (keys, etas, sigmas [runs]), chunk by chunk.
 
@@ -93,8 +105,10 @@ def run_grid(
     says it would end later, and no first chunk once it has passed (a program that waited
     for its turn past it runs nothing); the grid then returns with ``result=None``.
     ``turn()`` wraps the device work (``experiments.workers.device_turn``); ``clock`` is
-    the time ``deadline`` is compared with.
+    the time ``deadline`` is compared with; ``device_kind`` (default: the first device's) is
+    saved with the pace, which a resumed grid trusts only on the same kind (``saved_pace``).
     """
+    device_kind = device_kind or jax.devices()[0].device_kind
     init = jax.jit(jax.vmap(protocol.init))
     chunk = jax.jit(jax.vmap(protocol.chunk, in_axes=(0, 0, None)))
     finish = jax.jit(jax.vmap(protocol.finish))
@@ -125,7 +139,7 @@ def run_grid(
     done, records, run_s, chunk_s = 0, None, 0.0, None
     if saved is not None:
         carry, arrays, _ = checkpoint.restore(saved.path, carry_shape)
-        done, run_s, chunk_s = meta["chunks_done"], meta["run_s"], meta["chunk_s"]
+        done, run_s, chunk_s = meta["chunks_done"], meta["run_s"], saved_pace(meta, device_kind)
         records = _records_from(arrays) if done else None
         log(f"resumed from chunk {done} of {num_chunks} ({saved.path})")
     else:
@@ -134,14 +148,18 @@ def run_grid(
     def out_of_time() -> bool:
         if deadline is None:
             return False
-        # Before the first chunk its length is unknown (0 here): it starts unless the
-        # deadline has passed.
+        # Before the first chunk of a fresh grid, or of one saved on another kind of device,
+        # its length is unknown (0 here): it starts unless the deadline has passed.
         return clock() + 1.2 * (chunk_s or 0.0) > deadline
+
+    def pause_reason(what: str) -> str:
+        pace = f"at 1.2 × the last chunk's {chunk_s:.1f} s " if chunk_s else ""
+        return f"paused after chunk {done} of {num_chunks}: {what} would end {pace}past the deadline"
 
     with turn():
         for index in range(done, num_chunks):
             if out_of_time():
-                log(f"paused after chunk {done} of {num_chunks}: the next would end past the deadline")
+                log(pause_reason("the next"))
                 return GridRun(None, compile_s, run_s, done, num_chunks)
             begin = time.perf_counter()
             carry, record = compiled_chunk(carry, keys, jnp.int32(index))
@@ -156,12 +174,12 @@ def run_grid(
                     carry,
                     update=int(np.asarray(carry.state.update)[0]),
                     score=math.nan,
-                    config=dict(identity=identity, chunks_done=done, run_s=run_s, chunk_s=chunk_s),
+                    config=dict(identity=identity, chunks_done=done, run_s=run_s, chunk_s=chunk_s, device=device_kind),
                     metrics=_record_arrays(records),
                     keep=1,
                 )
         if out_of_time():  # finish executes the best parameters: less than a chunk
-            log(f"paused after chunk {done} of {num_chunks}: the finish would end past the deadline")
+            log(pause_reason("the finish"))
             return GridRun(None, compile_s, run_s, done, num_chunks)
         begin = time.perf_counter()
         result = jax.device_get(compiled_finish(carry, keys, records))

@@ -45,8 +45,10 @@ times each one's execution alone, once no program is training any more. On an H1
 (2026-12-16) a chunk of 27 BI runs took 2.5× the time of one of 3 oracle runs: more runs
 in a program cost little extra wall time. Programs side by side take turns on the device
 rather than overlap (H200, 2026-12-24, ``results/paper_layout_grid_hopper/``: Hopper's oracle
-took 26.5 s a chunk alone and ~160 s beside four other programs), so a grid costs about the
-sum of its programs' times alone: more runs in one program are cheap, more programs are not.
+took 26.5 s a chunk alone and ~160 s beside four other programs), so without CUDA's
+Multi-Process Service a grid costs about the sum of its programs' times alone; under it
+(``experiments/gpu_call.sh`` starts it) three of Hopper's programs trained side by side at
+~1.15x the time of one alone (``results/mps_h200_hopper/``).
 MJX's line search computes all 50 of its iterations under ``vmap``; ``bippo_jax.mjx_linesearch``
 stops it with the batch's last search, which is faster on the CPU (``results/mjx_linesearch_cpu/``)
 but not on the GPU, where that latency lies elsewhere (``results/mjx_linesearch_h200/``).

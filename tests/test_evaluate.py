@@ -101,6 +101,12 @@ def test_a_grid_paused_and_resumed_gives_what_the_one_program_gives(protocol, re
 
     paused = run_grid(*args, state_dir=state_dir, identity=identity, deadline=1.0, clock=lambda: now[0], log=log)
     assert paused.result is None and (paused.chunks_done, paused.num_chunks) == (1, 3)
+    # Resumed on the same kind of device 1 ms before the deadline: chunk 1's saved pace
+    # (far over 1 ms) keeps chunk 2 from starting, and the message names it.
+    said = []
+    again = run_grid(*args, state_dir=state_dir, identity=identity, deadline=1.0, clock=lambda: 0.999, log=said.append)
+    assert again.result is None and again.chunks_done == 1
+    assert said[-1].startswith("paused after chunk 1 of 3: the next would end at 1.2 × the last chunk's")
     with pytest.raises(GridStateError, match="another program"):
         run_grid(*args, state_dir=state_dir, identity={"program": "other", "runs": 2})
     resumed = run_grid(*args, state_dir=state_dir, identity=identity)
@@ -116,6 +122,16 @@ def test_a_grid_paused_and_resumed_gives_what_the_one_program_gives(protocol, re
         # dimension is far below anything the NLL is read for.
         tolerance = dict(rtol=0, atol=1e-3) if name.endswith((".belief_nll", ".belief_nll_median")) else {}
         np.testing.assert_allclose(a, b, **({"rtol": 1e-5, "atol": 1e-6} | tolerance), err_msg=name)
+
+
+def test_a_saved_pace_counts_only_on_the_kind_of_device_that_measured_it():
+    """A CPU chunk's 20 minutes must not keep a GPU from starting one (experiments.resumable)."""
+    from experiments.resumable import saved_pace
+
+    meta = {"chunk_s": 1200.0, "device": "cpu"}
+    assert saved_pace(meta, "cpu") == 1200.0
+    assert saved_pace(meta, "NVIDIA H200") is None
+    assert saved_pace({"chunk_s": 60.0}, "NVIDIA H200") is None  # saved before the device was recorded
 
 
 def test_the_executed_episodes_are_those_of_the_kept_parameters(protocol, config, result):
