@@ -4,8 +4,9 @@
         results/matmul_precision_h200_hopper/hopper_ppo.json --label cpu --label gpu_highest
 
 Each argument is a program's result (``<task>_<method>.json``, as ``experiments.sweep``
-writes it) or a sweep folder holding exactly one program of ``--task``/``--method``. A
-program gives one value per seed (``--key``, default ``best_eval_reward``):
+writes it) or a sweep folder holding exactly one program of ``--task``/``--method``; several
+joined by ``+`` pool their seeds into one sample (seeds 0–4 and, from ``--set seed=5``, 5–9;
+a seed in two of them is refused). A program gives one value per seed (``--key``, default ``best_eval_reward``):
 
 - ``--setting clean`` (the default): the run of η = 0, σ = 0;
 - ``--setting corrupted``: the seed's mean over the settings with η > 0 (the grid's claims);
@@ -28,6 +29,21 @@ import sys
 import numpy as np
 
 from experiments import report, stats
+
+
+def load_rows(paths: str, task: str | None = None, method: str | None = None) -> list[dict]:
+    """The rows of one program, or of several joined by ``+`` (``A.json+B.json``: seeds 0–4
+    and 5–9 of one method, run apart) pooled; a seed in two of them is refused, since its
+    runs would count twice as independent draws."""
+    rows, origin = [], {}
+    for path in paths.split("+"):
+        program_rows = load_program(path, task, method)["rows"]
+        for seed in sorted({r["seed"] for r in program_rows}):
+            if seed in origin:
+                raise SystemExit(f"compare: seed {seed} is in both {origin[seed]} and {path}: pool disjoint seeds")
+            origin[seed] = path
+        rows += program_rows
+    return rows
 
 
 def load_program(path: str, task: str | None = None, method: str | None = None) -> dict:
@@ -91,7 +107,11 @@ def lines(result: dict) -> list[str]:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("programs", nargs="+", help="program JSONs or sweep folders (the first is the baseline)")
+    parser.add_argument(
+        "programs",
+        nargs="+",
+        help="program JSONs or sweep folders (the first is the baseline); A+B pools their seeds",
+    )
     parser.add_argument("--label", action="append", help="a name per program (default: its path)")
     parser.add_argument("--task", help="the task, for a sweep folder of several programs")
     parser.add_argument("--method", help="the method, for a sweep folder of several programs")
@@ -110,7 +130,7 @@ def main(argv: list[str] | None = None) -> dict:
     samples = {}
     for label, path in zip(labels, args.programs, strict=True):
         try:
-            values = report.seed_values(load_program(path, args.task, args.method)["rows"], args.key, args.setting)
+            values = report.seed_values(load_rows(path, args.task, args.method), args.key, args.setting)
         except ValueError as error:
             raise SystemExit(f"compare: {path}: {error}") from None
         if not values:

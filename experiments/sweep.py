@@ -192,12 +192,17 @@ def program_overrides(
 
 
 def grid_inputs(base_seed: int, settings: list[tuple[float, float]], num_seeds: int):
-    """A program's runs [(η, σ, seed)], setting-major, and its vmapped arguments (keys, etas, sigmas)."""
+    """A program's runs [(η, σ, seed)], setting-major, and its vmapped arguments (keys, etas, sigmas).
+
+    Seeds run from ``base_seed`` (the config's ``seed``) to ``base_seed + num_seeds - 1``, and the
+    rows carry those numbers: ``--set seed=5 --seeds 5`` adds seeds 5–9 to a program of 0–4
+    without repeating one (``experiments.compare`` pools such programs).
+    """
     import jax
     import jax.numpy as jnp
 
-    grid = [(eta, sigma, seed) for (eta, sigma) in settings for seed in range(num_seeds)]
-    keys = jnp.stack([jax.random.PRNGKey(base_seed + seed) for _, _, seed in grid])
+    grid = [(eta, sigma, base_seed + seed) for (eta, sigma) in settings for seed in range(num_seeds)]
+    keys = jnp.stack([jax.random.PRNGKey(seed) for _, _, seed in grid])
     etas = jnp.asarray([g[0] for g in grid], jnp.float32)
     sigmas = jnp.asarray([g[1] for g in grid], jnp.float32)
     return grid, (keys, etas, sigmas)

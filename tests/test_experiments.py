@@ -513,3 +513,31 @@ def test_compare_reads_programs_and_tests_each_against_the_first(tmp_path, capsy
         compare.main([a, a, "--label", "x", "--label", "y", "--key", "nope"])
     with pytest.raises(SystemExit):
         compare.main([a, a])  # two programs need two distinct labels
+
+
+def test_compare_pools_programs_of_disjoint_seeds_and_refuses_a_seed_twice(tmp_path):
+    """``A+B`` pools two programs' seeds into one sample (seeds 0–2 and 3–4 of one method)."""
+    from experiments import compare
+
+    def rows(seeds, value):
+        return [dict(_row("hopper", "bi", 0.0, 0.0, s, 0.0), best_eval_reward=value + s) for s in seeds]
+
+    for name, seeds, value in (("a", range(3), 0.0), ("b", range(3, 5), 0.0), ("c", range(2, 4), 9.0)):
+        (tmp_path / name).mkdir()
+        _write_program(tmp_path / name, "hopper", "bi", rows(seeds, value))
+    a, b, c = (str(tmp_path / name / "hopper_bi.json") for name in "abc")
+    result = compare.main([f"{a}+{b}", c, "--label", "ab", "--label", "c"])
+    assert result["samples"]["ab"]["values"] == [0.0, 1.0, 2.0, 3.0, 4.0]
+    with pytest.raises(SystemExit, match="seed 2 is in both"):
+        compare.main([f"{a}+{c}", b, "--label", "ac", "--label", "b"])
+
+
+def test_a_grid_numbers_its_runs_from_the_configs_seed():
+    """``--set seed=5 --seeds 2`` runs seeds 5 and 6 and its rows say so (keys from those seeds)."""
+    import jax
+
+    from experiments.sweep import grid_inputs
+
+    grid, (keys, etas, _) = grid_inputs(5, [(0.0, 0.0), (0.3, 1.0)], 2)
+    assert grid == [(0.0, 0.0, 5), (0.0, 0.0, 6), (0.3, 1.0, 5), (0.3, 1.0, 6)]
+    assert (keys[1] == jax.random.PRNGKey(6)).all() and float(etas[2]) == pytest.approx(0.3)
