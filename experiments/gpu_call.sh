@@ -6,7 +6,8 @@
 #   GIT_COMMIT=$(git rev-parse --short HEAD) TASK=hopper METHODS=bi,ei,ppo bash experiments/gpu_call.sh
 # Needs brax, mujoco-mjx and distrax as wheels in .whl (benchmarks/README.md, "On the GPU"); writes into OUT_DIR (default /tmp/out).
 # To carry paused programs to another machine: STATE_OUT=1 (the default; STATE_OUT=0 skips it)
-# writes /tmp/sweep_state into OUT_DIR after the job as sweep_state.tgz.part* (<= 15 MB each:
+# writes SWEEP_STATE (/tmp/sweep_state) into OUT_DIR after the job as sweep_state.tgz.part*
+# (another SWEEP_STATE: its folder's name.tgz.part*; <= 15 MB each:
 # few files, as few come back; a machine can be taken back between calls, and what stays in its
 # /tmp is then lost, so every job brings its state out); a call
 # carries at most 64 MiB, so split it by program before carrying it (one archive each:
@@ -38,6 +39,9 @@ LAYOUT=${LAYOUT:-paper}
 SELECT=${SELECT:-evaluation}  # or training, update: selection by training returns (no evaluations; results/selection_rule_cpu_hopper)
 NAME=${NAME:-${TASK//,/_}}  # the out folder /tmp/sweep_$NAME and archive sweep_$NAME.tar.gz
 SWEEP_STATE=${SWEEP_STATE:-/tmp/sweep_state}  # another folder keeps a side experiment apart from the grid
+# SWEEP_ARGS: more arguments for experiments.sweep, after the script's (a later --etas, --sigmas
+# replaces the grid's), e.g. the mismatch runs:
+#   SWEEP_ARGS="--etas 0.3 --sigmas 1 --no-clean --mechanism mcar --test burst:0.3:1,5,20,100 --test dead:0.1,0.3"
 if [ -n "${STATE_IN:-}" ]; then
   for archive in $(ls "$STATE_IN" | sed -n 's/\(\.tgz\)\(\.part.*\)\{0,1\}$/\1/p' | sort -u); do
     cat "$STATE_IN/$archive"* | tar xzf - -C /tmp --skip-old-files && echo "unpacked $archive" || exit 1
@@ -59,12 +63,13 @@ T0=$(date +%s)
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT_DIR/card.txt"
 timeout $(( PAUSE + 60 )) python3 -u -m experiments.sweep --tasks "$TASK" --methods "$METHODS" --seeds "$SEEDS" \
   --layout "$LAYOUT" --select-by "$SELECT" --exclusive-timing --state "$SWEEP_STATE" --pause-after "$PAUSE" --timeout $(( PAUSE + 50 )) \
-  --out /tmp/sweep_$NAME --archive "$OUT_DIR/sweep_$NAME.tar.gz" > "$OUT_DIR/sweep.log" 2>&1
+  --out /tmp/sweep_$NAME --archive "$OUT_DIR/sweep_$NAME.tar.gz" ${SWEEP_ARGS:-} > "$OUT_DIR/sweep_$NAME.log" 2>&1
 echo "sweep rc $? at $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timeline.txt"
 du -sh "$SWEEP_STATE" | tee -a "$OUT_DIR/timeline.txt"
 grep -h -E "^\[|compile" /tmp/sweep_$NAME/*.log | grep -v WARNING | tail -n 40
-tail -n 15 "$OUT_DIR/sweep.log"
-if [ "${STATE_OUT:-1}" = 1 ]; then
-  (cd "$(dirname "$SWEEP_STATE")" && tar czf - "$(basename "$SWEEP_STATE")" | split -b 15000000 - "$OUT_DIR/sweep_state.tgz.part")
-  ls -la "$OUT_DIR"/sweep_state.tgz.part*
+tail -n 15 "$OUT_DIR/sweep_$NAME.log"
+if [ "${STATE_OUT:-1}" = 1 ] && [ -d "$SWEEP_STATE" ]; then  # no state yet: no chunk ended
+  STATE_NAME=$(basename "$SWEEP_STATE")  # sweep_state unless SWEEP_STATE names another: two jobs side by side keep apart
+  (cd "$(dirname "$SWEEP_STATE")" && tar czf - "$STATE_NAME" | split -b 15000000 - "$OUT_DIR/$STATE_NAME.tgz.part")
+  ls -la "$OUT_DIR/$STATE_NAME".tgz.part*
 fi
