@@ -14,8 +14,9 @@
 # tar czf hopper_bi.tgz sweep_state/hopper_bi); STATE_IN=DIR unpacks, before the job,
 # every DIR/*.tgz and every DIR/*.tgz.part* group (joined in name order) into /tmp, keeping
 # files already there (tar --skip-old-files), so a state newer than the carried one stays.
-# PREPARE_ONLY=1 installs the wheels and unpacks STATE_IN, then stops: a machine then holds
-# more carried state than one call can carry beside the wheels.
+# PREPARE_ONLY=1 installs the wheels, unpacks STATE_IN and starts MPS, then stops: a machine then
+# holds more carried state than one call can carry beside the wheels, and jobs started side by
+# side after it (each with its NAME and SWEEP_STATE) do not race to install.
 # MPS=1 (the default; MPS=0 leaves it off) starts CUDA's Multi-Process Service daemon (if it is
 # not running) so that the programs' kernels run on the device at the same time instead of
 # taking turns: three of Hopper's programs side by side then train at ~1.15x the time of one
@@ -47,7 +48,6 @@ if [ -n "${STATE_IN:-}" ]; then
     cat "$STATE_IN/$archive"* | tar xzf - -C /tmp --skip-old-files && echo "unpacked $archive" || exit 1
   done
 fi
-if [ "${PREPARE_ONLY:-0}" = 1 ]; then echo "installed and unpacked; no sweep"; exit 0; fi
 if [ "${MPS:-1}" = 1 ]; then
   if pgrep -f nvidia-cuda-mps-control > /dev/null; then echo "MPS: running"
   elif command -v nvidia-cuda-mps-control > /dev/null && nvidia-cuda-mps-control -d; then
@@ -59,6 +59,7 @@ if [ "${MPS:-1}" = 1 ]; then
     fi
   else echo "MPS: nvidia-cuda-mps-control not found or failed to start; the programs take turns"; fi
 fi 2>&1 | tee -a "$OUT_DIR/timeline.txt"
+if [ "${PREPARE_ONLY:-0}" = 1 ]; then echo "installed, unpacked, MPS as above; no sweep"; exit 0; fi
 T0=$(date +%s)
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT_DIR/card.txt"
 timeout $(( PAUSE + 60 )) python3 -u -m experiments.sweep --tasks "$TASK" --methods "$METHODS" --seeds "$SEEDS" \
