@@ -6,10 +6,9 @@
 #   GIT_COMMIT=$(git rev-parse --short HEAD) TASK=hopper METHODS=bi,ei,ppo bash experiments/gpu_call.sh
 # Needs brax, mujoco-mjx and distrax as wheels in .whl (benchmarks/README.md, "On the GPU"); writes into OUT_DIR (default /tmp/out).
 # To carry paused programs to another machine: STATE_OUT=1 (the default; STATE_OUT=0 skips it)
-# writes SWEEP_STATE (/tmp/sweep_state) into OUT_DIR after the job as sweep_state.tgz.part*
-# (another SWEEP_STATE: its folder's name.tgz.part*; <= 15 MB each:
-# few files, as few come back; a machine can be taken back between calls, and what stays in its
-# /tmp is then lost, so every job brings its state out); a call
+# writes SWEEP_STATE into OUT_DIR after the job as <its folder's name>.tgz.part*, <= 15 MB each
+# (sweep_state.tgz.part* by default; few files, as few come back). A machine can be taken back
+# between calls, and what its /tmp held is then lost, so every job brings its state out. A call
 # carries at most 64 MiB, so split it by program before carrying it (one archive each:
 # tar czf hopper_bi.tgz sweep_state/hopper_bi); STATE_IN=DIR unpacks, before the job,
 # every DIR/*.tgz and every DIR/*.tgz.part* group (joined in name order) into /tmp, keeping
