@@ -20,6 +20,11 @@
 # not running) so that the programs' kernels run on the device at the same time instead of
 # taking turns: three of Hopper's programs side by side then train at ~1.15x the time of one
 # alone, against the sum of their times without it (results/mps_h200_hopper).
+# DETACH=1 starts the sweep in a process session of its own (setsid), which outlives the call
+# while the machine is held, and returns after WAIT seconds (default 540) or when the sweep
+# ends; the same command again, on the same machine, waits on that sweep instead of starting
+# another. No program then pauses and compiles again each call: PAUSE is the whole grid's
+# (default 1500 in this mode). Each call reports the chunks so far and brings the state out.
 set -u
 OUT_DIR=${OUT_DIR:-/tmp/out}
 mkdir -p "$OUT_DIR"
@@ -61,13 +66,27 @@ fi 2>&1 | tee -a "$OUT_DIR/timeline.txt"
 if [ "${PREPARE_ONLY:-0}" = 1 ]; then echo "installed, unpacked, MPS as above; no sweep"; exit 0; fi
 T0=$(date +%s)
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT_DIR/card.txt"
-timeout $(( PAUSE + 60 )) python3 -u -m experiments.sweep --tasks "$TASK" --methods "$METHODS" --seeds "$SEEDS" \
-  --layout "$LAYOUT" --select-by "$SELECT" --exclusive-timing --state "$SWEEP_STATE" --pause-after "$PAUSE" --timeout $(( PAUSE + 50 )) \
-  --out /tmp/sweep_$NAME --archive "$OUT_DIR/sweep_$NAME.tar.gz" ${SWEEP_ARGS:-} > "$OUT_DIR/sweep_$NAME.log" 2>&1
-echo "sweep rc $? at $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timeline.txt"
+[ "${DETACH:-0}" = 1 ] && PAUSE=${PAUSE_DETACHED:-1500}
+ARCHIVE=/tmp/sweep_$NAME.tar.gz LOG=/tmp/sweep_$NAME.log RC=/tmp/sweep_$NAME.rc
+SWEEP=(python3 -u -m experiments.sweep --tasks "$TASK" --methods "$METHODS" --seeds "$SEEDS"
+  --layout "$LAYOUT" --select-by "$SELECT" --exclusive-timing --state "$SWEEP_STATE" --pause-after "$PAUSE"
+  --timeout $(( PAUSE + 50 )) --out /tmp/sweep_$NAME --archive "$ARCHIVE" ${SWEEP_ARGS:-})
+if [ "${DETACH:-0}" != 1 ]; then
+  rm -f "$RC"; timeout $(( PAUSE + 60 )) "${SWEEP[@]}" > "$LOG" 2>&1; echo $? > "$RC"
+elif [ -f "$RC" ] || pgrep -f -- "--out /tmp/sweep_$NAME " > /dev/null; then
+  echo "attached to the sweep $NAME started earlier" | tee -a "$OUT_DIR/timeline.txt"
+else  # setsid: a process session of its own, which the end of this call does not kill
+  setsid nohup bash -c "$(printf '%q ' timeout $(( PAUSE + 60 )) "${SWEEP[@]}") > $LOG 2>&1; echo \$? > $RC" \
+    < /dev/null > /dev/null 2>&1 &
+  echo "started the sweep $NAME detached" | tee -a "$OUT_DIR/timeline.txt"
+fi
+while [ ! -f "$RC" ] && [ $(( $(date +%s) - T0 )) -lt "${WAIT:-540}" ]; do sleep 5; done
+[ -f "$RC" ] && cp "$ARCHIVE" "$OUT_DIR/" 2>/dev/null
+cp "$LOG" "$OUT_DIR/sweep_$NAME.log"
+echo "sweep rc $(cat "$RC" 2>/dev/null || echo running) at $(( $(date +%s) - T0 )) s" | tee -a "$OUT_DIR/timeline.txt"
 du -sh "$SWEEP_STATE" | tee -a "$OUT_DIR/timeline.txt"
 grep -h -E "^\[|compile" /tmp/sweep_$NAME/*.log | grep -v WARNING | tail -n 40
-tail -n 15 "$OUT_DIR/sweep_$NAME.log"
+tail -n 15 "$LOG"
 if [ "${STATE_OUT:-1}" = 1 ] && [ -d "$SWEEP_STATE" ]; then  # no state yet: no chunk ended
   STATE_NAME=$(basename "$SWEEP_STATE")  # sweep_state unless SWEEP_STATE names another: two jobs side by side keep apart
   (cd "$(dirname "$SWEEP_STATE")" && tar czf - "$STATE_NAME" | split -b 15000000 - "$OUT_DIR/$STATE_NAME.tgz.part")
