@@ -109,6 +109,23 @@ def first_failure(metrics: Mapping[str, np.ndarray], order: Sequence[str] = ()) 
     return None if earliest is None else (earliest[1], earliest[0][0])
 
 
+def extend_history(history: Mapping[str, np.ndarray], new: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``history`` (name -> [runs, updates so far]) with ``new`` ([runs, more]) appended on
+    axis 1. A metric that ``history`` lacks, saved before the metric existed, reads 0 there:
+    only ``skipped_steps`` was added so, and a run saved before it whose parameters stayed
+    finite skipped no step (a NaN/Inf gradient made every parameter NaN then)."""
+    if not history:
+        return dict(new)
+    updates_so_far = np.asarray(next(iter(history.values()))).shape[1]
+
+    def earlier(name, value):
+        if name in history:
+            return np.asarray(history[name])
+        return np.zeros(value.shape[:1] + (updates_so_far,) + value.shape[2:], value.dtype)
+
+    return {k: np.concatenate([earlier(k, np.asarray(v)), np.asarray(v)], axis=1) for k, v in new.items()}
+
+
 def best_episode_return(metrics: Mapping[str, np.ndarray]) -> float:
     """The highest ``episode_return`` over updates after the first finished episode (NaN if none).
 

@@ -196,12 +196,6 @@ def _describe_failure(name: str, state: TrainState) -> str:
     return name
 
 
-def _concat(history: dict[str, np.ndarray], metrics: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    if not history:
-        return metrics
-    return {k: np.concatenate([history[k], v], axis=1) for k, v in metrics.items()}
-
-
 class _Run:
     """One command-line run's host state: its folder, outputs and last completed state."""
 
@@ -314,7 +308,7 @@ def _train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | Non
             busy = _Worker(functools.partial(_compute, compiled, run.state, jnp.int32(run.update), *num_active(n)))
             (new_state, metrics), interrupted = _wait_or_finish(busy, first, first + n - 1)
             metrics = {k: np.asarray(v)[:, :n] for k, v in metrics.items()}  # [seeds, n]: the slots run
-            run.history = _concat(run.history, metrics)
+            run.history = run_io.extend_history(run.history, metrics)
             run.write_metrics()
             for board in boards:
                 board.write(metrics)

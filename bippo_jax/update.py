@@ -52,8 +52,12 @@ from bippo_jax.rollout import (
 
 LOSS_METRICS = ("policy_objective", "value_loss", "model_nll", "entropy", "approx_kl", "clip_fraction")
 METRIC_NAMES = (
-    ("env_steps", "episode_return", "episodes") + LOSS_METRICS + ("imputation_mse", "missing_fraction", "grad_norm")
+    ("env_steps", "episode_return", "episodes")
+    + LOSS_METRICS
+    + ("imputation_mse", "missing_fraction", "grad_norm", "skipped_steps")
 )
+# skipped_steps: the fraction of the update's gradient steps whose gradient was not finite and
+# that therefore left the parameters and the optimizer state as they were (``finite_step``).
 # Health flags (1.0 = every entry finite), checked on the host between chunks to name where a
 # NaN/Inf first appeared: the networks' parameters after the update, and the imputer state
 # (BI-PPO's beliefs) carried out of the rollout.
@@ -76,6 +80,19 @@ def all_finite(tree) -> jax.Array:
     """[] float32: 1.0 if every entry of every floating leaf of ``tree`` is finite, else 0.0."""
     flags = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
     return jnp.all(jnp.stack(flags)).astype(jnp.float32) if flags else jnp.ones((), jnp.float32)
+
+
+def finite_step(grads, stepped: tuple, unchanged: tuple) -> tuple[tuple, jax.Array]:
+    """``stepped`` (the parameters and optimizer state after the step) where every entry of
+    ``grads`` is finite, else ``unchanged`` (those before it), and 1.0 where the step was
+    skipped. optax.apply_if_finite's rule without its counters, so a state keeps the
+    structure saved by runs made before the rule: one NaN/Inf gradient (a belief's likelihood
+    overflowing, say) would otherwise turn every parameter NaN through the clipping's 0 · ∞,
+    and a run of a vmapped grid with NaN actions slows every run of it (MJX's solver then
+    runs to its iteration cap)."""
+    finite = all_finite(grads) > 0
+    kept = jax.tree.map(lambda new, old: jnp.where(finite, new, old), stepped, unchanged)
+    return kept, 1.0 - finite.astype(jnp.float32)
 
 
 class TrainState(NamedTuple):
@@ -425,8 +442,9 @@ def sgd_step_on(setup: Setup, part: str | None, part_loss):
             key,
         )
         updates, own_state = part_optimizer.update(grads, own(opt_state), own(params))
-        params = with_own(params, optax.apply_updates(own(params), updates))
-        return (params, with_own(opt_state, own_state), noise_var), metrics
+        stepped = (optax.apply_updates(own(params), updates), own_state)
+        (own_params, own_state), metrics["skipped_steps"] = finite_step(grads, stepped, (own(params), own(opt_state)))
+        return (with_own(params, own_params), with_own(opt_state, own_state), noise_var), metrics
 
     return step
 
@@ -499,6 +517,8 @@ def two_phase_update(setup: Setup, prepared: Prepared, params, opt_state, k_epoc
         # takes one step, as the two parts' gradients are disjoint
         squares = [jnp.mean(m["grad_norm"] ** 2) for m in (ac_metrics, model_metrics)]
         metrics["grad_norm"] = jnp.sqrt(squares[0] + squares[1])
+        skipped = [m["skipped_steps"] for m in (ac_metrics, model_metrics)]
+        metrics["skipped_steps"] = (skipped[0].sum() + skipped[1].sum()) / (skipped[0].size + skipped[1].size)
     params, opt_state, _ = carry
     return params, opt_state, metrics
 
@@ -514,9 +534,10 @@ def kfac_update(setup: Setup, prepared: Prepared, params, opt_state, key: jax.Ar
         loss, config.max_grad_norm, params, prepared.batch, prepared.noise_var, k_entropy
     )
     step_size = step_size_schedule(config, 1)
-    params, opt_state, _ = kfac.natural_step(
+    stepped = kfac.natural_step(
         setup.kfac, config.kfac_kl_clip, step_size, params, opt_state, prepared.batch, grads, k_curvature
-    )
+    )[:2]
+    (params, opt_state), metrics["skipped_steps"] = finite_step(grads, stepped, (params, opt_state))
     return params, opt_state, metrics
 
 

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bippo_jax import checkpoint
+from bippo_jax import checkpoint, run_io
 from bippo_jax.evaluate import ChunkRecord, Protocol, ProtocolResult
 
 
@@ -55,7 +55,9 @@ def _stack_records(records: ChunkRecord | None, new: ChunkRecord) -> ChunkRecord
     new = jax.tree.map(lambda x: np.asarray(x)[:, None], new)
     if records is None:
         return new
-    return jax.tree.map(lambda a, b: np.concatenate([a, b], axis=1), records, new)
+    metrics = run_io.extend_history(records.metrics, new.metrics)  # a state saved before a metric existed
+    rest = jax.tree.map(lambda a, b: np.concatenate([a, b], axis=1), records[1:], new[1:])
+    return ChunkRecord(metrics, *rest)
 
 
 def _record_arrays(records: ChunkRecord) -> dict[str, np.ndarray]:

@@ -12,6 +12,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from bippo_jax import losses, normalization, update
 from bippo_jax.config import make_config
@@ -114,3 +115,49 @@ def test_phases_run_apart_equal_the_trainers_update():
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), after, expected)
     for name, value in metrics.items():
         np.testing.assert_allclose(value, expected_metrics[name][0], rtol=1e-5, atol=1e-6, err_msg=name)
+
+
+def _quadratic_step(max_grad_norm: float):
+    """``update.sgd_step_on`` for J(w) = [w · x, |w|²] (two terms) on a minibatch x, with Adam."""
+    setup = type("Setup", (), {})()
+    setup.config = dataclasses.replace(CONFIG, max_grad_norm=max_grad_norm)
+    setup.optimizer = setup.model_optimizer = optax.adam(0.1)
+
+    def loss(params, x, noise_var, key):
+        return jnp.stack([jnp.sum(params["w"] * x), jnp.sum(params["w"] ** 2)]), {}
+
+    return jax.jit(update.sgd_step_on(setup, None, loss)), setup.optimizer
+
+
+def test_a_nonfinite_gradient_leaves_the_parameters_and_adam_as_they_were():
+    """One NaN/Inf entry of a minibatch's gradient: the step is skipped (params and Adam's
+    moments unchanged, ``skipped_steps`` 1), and the next finite step is the one a run
+    without the bad minibatch takes, for clipped and unclipped gradients alike."""
+    for max_grad_norm in (0.5, float("inf")):
+        step, adam = _quadratic_step(max_grad_norm)
+        params = {"w": jnp.array([1.0, -2.0, 0.5])}
+        carry = (params, adam.init(params), jnp.zeros(()))
+        good = jnp.array([0.3, 0.1, -0.2])
+        for bad_entry in (jnp.nan, jnp.inf):
+            bad = good.at[1].set(bad_entry)
+            after_bad, metrics = step(carry, (bad, jax.random.PRNGKey(0)))
+            assert float(metrics["skipped_steps"]) == 1.0
+            jax.tree.map(np.testing.assert_array_equal, after_bad[:2], carry[:2])
+            after_good, metrics = step(after_bad, (good, jax.random.PRNGKey(0)))
+            assert float(metrics["skipped_steps"]) == 0.0
+            direct, _ = step(carry, (good, jax.random.PRNGKey(0)))
+            jax.tree.map(np.testing.assert_array_equal, after_good[:2], direct[:2])
+            assert not np.allclose(after_good[0]["w"], params["w"])  # a finite step does move
+
+
+def test_histories_saved_before_a_metric_existed_extend_with_zeros():
+    """A run or grid saved before ``skipped_steps`` existed resumes: the metric reads 0 over
+    the saved updates (such a run's parameters stayed finite, so it skipped no step)."""
+    from bippo_jax.run_io import extend_history
+
+    saved = {"grad_norm": np.ones((3, 4))}
+    new = {"grad_norm": np.full((3, 2), 2.0), "skipped_steps": np.full((3, 2), 0.5)}
+    merged = extend_history(saved, new)
+    np.testing.assert_array_equal(merged["grad_norm"], np.concatenate([saved["grad_norm"], new["grad_norm"]], 1))
+    np.testing.assert_array_equal(merged["skipped_steps"], [[0, 0, 0, 0, 0.5, 0.5]] * 3)
+    assert extend_history({}, new) == new
