@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import re
 
@@ -541,3 +542,41 @@ def test_a_grid_numbers_its_runs_from_the_configs_seed():
     grid, (keys, etas, _) = grid_inputs(5, [(0.0, 0.0), (0.3, 1.0)], 2)
     assert grid == [(0.0, 0.0, 5), (0.0, 0.0, 6), (0.3, 1.0, 5), (0.3, 1.0, 6)]
     assert (keys[1] == jax.random.PRNGKey(6)).all() and float(etas[2]) == pytest.approx(0.3)
+
+
+def test_claims_pool_a_tasks_programs_over_folders_and_count_verdicts_per_claim(tmp_path):
+    """``experiments.claims``: one task's programs from two folders give its claims (the same
+    verdicts as ``report.orderings`` on all their rows); per claim the tasks where it holds,
+    fails, is undecided, the rest not run; a (task, method) given twice is refused."""
+    from experiments import claims, report
+
+    def program_rows(task, method, rewards, mse):
+        return [_row(task, method, eta, 1.0, s, r, mse=mse) for s, r in enumerate(rewards) for eta in (0.1, 0.3)]
+
+    first, second = tmp_path / "first", tmp_path / "second"
+    first.mkdir()
+    second.mkdir()
+    rows = {
+        ("hopper", "bi"): program_rows("hopper", "bi", (50.0, 52.0, 54.0), 0.01),
+        ("hopper", "fa"): program_rows("hopper", "fa", (10.0, 11.0, 12.0), 0.05),
+        ("hopper", "bmi"): program_rows("hopper", "bmi", (5.0, 60.0, 30.0), 0.1),
+        ("ant", "bi"): program_rows("ant", "bi", (1.0, 2.0, 3.0), 0.2),
+        ("ant", "fa"): program_rows("ant", "fa", (7.0, 8.0, 9.0), 0.1),
+    }
+    for (task, method), r in rows.items():
+        _write_program(first if method == "bi" else second, task, method, r)
+    summary = {r["claim"]: r for r in claims.main([str(first), str(second), "--out", str(tmp_path / "out")])}
+    assert summary["bi > fa"]["holds"] == ["hopper"] and summary["bi > fa"]["fails"] == ["ant"]
+    assert summary["bi > bmi"]["undecided"] == ["hopper"] and "ant" in summary["bi > bmi"]["not run"]
+    assert len(summary["bi > ei"]["not run"]) == 8
+    assert summary["bi < fa"]["holds"] == ["hopper"] and summary["bi < fa"]["fails"] == ["ant"]
+    with open(tmp_path / "out" / "claims.csv") as f:
+        written = list(csv.DictReader(f))
+    expected = report.orderings([row for r in rows.values() for row in r])
+    assert [(w["task"], w["claim"], w["verdict"]) for w in written] == [
+        (e["task"], e["claim"], e["verdict"]) for e in expected
+    ]
+    assert all(w["a_from"] == str(first) for w in written if w["claim"].startswith("bi"))
+    assert "| bi > fa | reward | 1 (hopper) | 1 (ant) | 0 | 6 |" in (tmp_path / "out" / "summary.md").read_text()
+    with pytest.raises(SystemExit, match="task=hopper method=bi is in both"):
+        claims.main([str(first), str(first / "hopper_bi.json")])

@@ -1,0 +1,126 @@
+"""The paper's claims over several grids: per task and claim a verdict, and per claim on how
+many of the paper's eight tasks it holds, fails or is undecided.
+
+    python -m experiments.claims results/paper_layout_grid_idp results/paper_layout_grid_hopper_eval \\
+        --out results/paper_grid_claims
+
+Each argument is a sweep folder (or one program's ``<task>_<method>.json``). A task's grid may
+come from several folders (programs run in different device allowances); its programs are
+pooled by (task, method), and a (task, method) found twice is refused, since nothing says
+which to keep (pool seeds of one method with ``experiments.compare A+B`` instead). The
+verdicts are ``report.orderings``'s: the difference of per-seed means over η > 0, a bootstrap
+95% interval over seeds, holds / fails / undecided, and the rank test's p.
+
+Writes into ``--out``: ``claims.csv`` (``task, claim, metric, difference, ci_low, ci_high,
+verdict, rank_p``, then ``a_mean, b_mean, seeds`` and the folders the two programs came
+from) and ``summary.md``, one row per claim: the tasks where it holds, fails, is undecided,
+and those not yet run (a method of the claim missing there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import sys
+
+from experiments import report
+from experiments.compare import load_program
+from experiments.sweep import TASKS
+
+VERDICTS = ("holds", "fails", "undecided")
+CSV_FIELDS = ("task", "claim", "metric", "difference", "ci_low", "ci_high", "verdict", "rank_p")
+CSV_FIELDS += ("a_mean", "b_mean", "seeds", "a_from", "b_from")
+
+
+def paper_claims() -> list[tuple[str, str, str]]:
+    """(claim, a, b) in the order ``report.orderings`` writes them."""
+    claims = [(f"{a} > {b}", a, b) for a, b in report.PAPER_ORDER]
+    return claims + [(f"{a} < {b}", a, b) for a, b in report.PAPER_MSE_ORDER]
+
+
+def load_programs(paths: list[str]) -> dict[tuple[str, str], tuple[dict, str]]:
+    """(task, method) -> (program, where it came from), every program of every path; the
+    oracle ``ppo`` is left out (no claim names it)."""
+    found: dict[tuple[str, str], tuple[dict, str]] = {}
+    for path in paths:
+        if not os.path.exists(path):
+            raise SystemExit(f"claims: {path!r} does not exist: give sweep folders or program JSONs")
+        programs = report.load(path)[1] if os.path.isdir(path) else [load_program(path)]
+        for program in programs:
+            key = (program["task"], program["method"])
+            if key[1] == "ppo":
+                continue
+            if key in found:
+                raise SystemExit(
+                    f"claims: task={key[0]} method={key[1]} is in both {found[key][1]} and {path}: "
+                    "give each program once (pool one method's seeds with experiments.compare A+B)"
+                )
+            found[key] = (program, path)
+    return found
+
+
+def task_claims(programs: dict[tuple[str, str], tuple[dict, str]]) -> list[dict]:
+    """``report.orderings`` over every task's pooled programs, each row naming the folders
+    of its two programs."""
+    rows = [row for program, _ in programs.values() for row in program["rows"]]
+    out = []
+    for claim in report.orderings(rows):
+        a, b = claim["claim"].replace(">", "<").split(" < ")
+        out.append(claim | dict(a_from=programs[(claim["task"], a)][1], b_from=programs[(claim["task"], b)][1]))
+    return out
+
+
+def summary_rows(claims: list[dict], programs: dict[tuple[str, str], tuple[dict, str]]) -> list[dict]:
+    """Per paper claim: the tasks (of the paper's eight) where it holds, fails, is undecided,
+    and those where a method of it has not run."""
+    verdict_of = {(c["task"], c["claim"]): c["verdict"] for c in claims}
+    rows = []
+    for claim, a, b in paper_claims():
+        row = {v: [] for v in (*VERDICTS, "not run")}
+        for task in TASKS:
+            if (task, a) in programs and (task, b) in programs:
+                row[verdict_of.get((task, claim), "not run")].append(task)
+            else:
+                row["not run"].append(task)
+        rows.append(dict(claim=claim, metric="reward" if ">" in claim else "imputation_mse", **row))
+    return rows
+
+
+def summary_markdown(rows: list[dict]) -> str:
+    lines = [
+        "| claim | metric | holds | fails | undecided | not run |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        cells = [f"{len(r[v])}" + (f" ({', '.join(r[v])})" if r[v] and v != "not run" else "") for v in VERDICTS]
+        lines.append(f"| {r['claim']} | {r['metric']} | " + " | ".join(cells) + f" | {len(r['not run'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def write(out: str, claims: list[dict], rows: list[dict]) -> None:
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "claims.csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(claims)
+    with open(os.path.join(out, "summary.md"), "w") as f:
+        f.write(summary_markdown(rows))
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("paths", nargs="+", help="sweep folders or program JSONs")
+    parser.add_argument("--out", help="folder for claims.csv and summary.md (default: print only)")
+    args = parser.parse_args(argv)
+    programs = load_programs(args.paths)
+    claims = task_claims(programs)
+    rows = summary_rows(claims, programs)
+    print(summary_markdown(rows), end="")
+    if args.out:
+        write(args.out, claims, rows)
+    return rows
+
+
+if __name__ == "__main__":
+    sys.exit(main() and 0)
