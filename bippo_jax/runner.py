@@ -188,6 +188,22 @@ def _nonfinite_leaf(tree: Any) -> str:
     return "?"
 
 
+def _warn_skipped(skipped: np.ndarray | None, first: int, progress) -> None:
+    """A line on stderr when some of a chunk's gradient steps were skipped (a NaN/Inf
+    gradient, ``update.finite_step``): training goes on, but a run that skips often is not
+    learning what its metrics suggest."""
+    if skipped is None or not np.any(skipped > 0):
+        return
+    progress.flush()
+    updates = np.flatnonzero(np.any(skipped > 0, axis=0)) + first
+    print(
+        f"warning: a NaN/Inf gradient was skipped in {len(updates)} update(s) from update {updates[0]} "
+        f"(largest fraction of an update's steps skipped: {float(np.max(skipped)):.3g}); "
+        "the parameters stayed finite (metric skipped_steps)",
+        file=sys.stderr,
+    )
+
+
 def _describe_failure(name: str, state: TrainState) -> str:
     if name == "params_finite":
         return f"the parameters (first non-finite leaf at the chunk's end: {_nonfinite_leaf(state.params)})"
@@ -324,6 +340,7 @@ def _train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | Non
                     file=sys.stderr,
                 )
                 return FAILED
+            _warn_skipped(metrics.get("skipped_steps"), first, progress)
             run.state = new_state
             with _signals_held():
                 run.save()

@@ -161,3 +161,20 @@ def test_histories_saved_before_a_metric_existed_extend_with_zeros():
     np.testing.assert_array_equal(merged["grad_norm"], np.concatenate([saved["grad_norm"], new["grad_norm"]], 1))
     np.testing.assert_array_equal(merged["skipped_steps"], [[0, 0, 0, 0, 0.5, 0.5]] * 3)
     assert extend_history({}, new) == new
+
+
+def test_the_trainer_warns_when_a_chunk_skipped_a_gradient_step(capsys):
+    """The command-line trainer names the first update that skipped a step, once a chunk."""
+    from bippo_jax import runner
+
+    class Progress:
+        def flush(self):
+            pass
+
+    runner._warn_skipped(np.zeros((2, 5)), 11, Progress())
+    assert capsys.readouterr().err == ""
+    skipped = np.zeros((2, 5))
+    skipped[1, 2], skipped[0, 4] = 1 / 320, 2 / 320
+    runner._warn_skipped(skipped, 11, Progress())
+    err = capsys.readouterr().err
+    assert "in 2 update(s) from update 13" in err and "0.00625" in err
