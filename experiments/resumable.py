@@ -60,6 +60,16 @@ def _stack_records(records: ChunkRecord | None, new: ChunkRecord) -> ChunkRecord
     return ChunkRecord(metrics, *rest)
 
 
+def _skipped_note(metrics: dict[str, np.ndarray]) -> str:
+    """For a chunk's log line: ", runs 3, 17 skipped a NaN/Inf gradient step" where runs did
+    (``update.finite_step``), else "" (also for a record saved before the metric)."""
+    skipped = np.asarray(metrics.get("skipped_steps", 0.0))
+    if not np.any(skipped > 0):
+        return ""
+    runs = np.flatnonzero(np.any(skipped.reshape(skipped.shape[0], -1) > 0, axis=1))
+    return f", runs {', '.join(map(str, runs))} skipped a NaN/Inf gradient step"
+
+
 def _record_arrays(records: ChunkRecord) -> dict[str, np.ndarray]:
     arrays = {f"metric.{k}": v for k, v in records.metrics.items()}
     return arrays | {"eval_return": records.eval_return, "eval_update": records.eval_update}
@@ -169,7 +179,7 @@ def run_grid(
             chunk_s = time.perf_counter() - begin
             run_s += chunk_s
             done = index + 1
-            log(f"chunk {done} of {num_chunks} in {chunk_s:.1f} s")
+            log(f"chunk {done} of {num_chunks} in {chunk_s:.1f} s" + _skipped_note(record.metrics))
             if state_dir:
                 checkpoint.save(
                     state_dir,

@@ -580,3 +580,13 @@ def test_claims_pool_a_tasks_programs_over_folders_and_count_verdicts_per_claim(
     assert "| bi > fa | reward | 1 (hopper) | 1 (ant) | 0 | 6 |" in (tmp_path / "out" / "summary.md").read_text()
     with pytest.raises(SystemExit, match="task=hopper method=bi is in both"):
         claims.main([str(first), str(first / "hopper_bi.json")])
+
+
+def test_a_grid_chunk_line_names_the_runs_that_skipped_a_step():
+    from experiments.resumable import _skipped_note
+
+    assert _skipped_note({"skipped_steps": np.zeros((4, 61))}) == ""
+    skipped = np.zeros((4, 61))
+    skipped[3, 10] = 0.01
+    assert _skipped_note({"skipped_steps": skipped}) == ", runs 3 skipped a NaN/Inf gradient step"
+    assert _skipped_note({}) == ""  # a record saved before the metric
