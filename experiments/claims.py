@@ -14,7 +14,8 @@ verdicts are ``report.orderings``'s: the difference of per-seed means over η > 
 Writes into ``--out``: ``claims.csv`` (``task, claim, metric, difference, ci_low, ci_high,
 verdict, rank_p``, then ``a_mean, b_mean, seeds`` and the folders the two programs came
 from) and ``summary.md``, one row per claim: the tasks where it holds, fails, is undecided,
-and those not yet run (a method of the claim missing there).
+and those not yet run (a method of the claim missing there); ``overview.png``, one panel per
+task: each method's mean executed reward over η > 0 with its bootstrap interval over seeds.
 """
 
 from __future__ import annotations
@@ -87,6 +88,49 @@ def summary_rows(claims: list[dict], programs: dict[tuple[str, str], tuple[dict,
     return rows
 
 
+def overview_figure(programs: dict[tuple[str, str], tuple[dict, str]], path: str) -> bool:
+    """One panel per task that has a program: each method's mean executed reward over η > 0
+    (the claims' statistic: per seed, then over seeds) with its bootstrap 95% interval and
+    the seeds as dots. False (no file) when no program has a corrupted setting."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from experiments import stats
+
+    panels = {}
+    for task in TASKS:
+        methods = [m for m in report.FIGURE_METHODS if (task, m) in programs]
+        values = {m: report.seed_values(programs[(task, m)][0]["rows"], "reward_mean") for m in methods}
+        values = {m: v for m, v in values.items() if v}
+        if values:
+            panels[task] = values
+    if not panels:
+        return False
+    cols = min(4, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.8 * rows), squeeze=False)
+    for ax, (task, values) in zip(axes.flat, panels.items()):
+        for i, (method, seeds) in enumerate(values.items()):
+            mean, low, high = stats.interval(seeds)
+            color = f"C{report.FIGURE_METHODS.index(method)}"  # one color a method in every panel
+            ax.bar(i, mean, 0.7, yerr=[[mean - low], [high - mean]], capsize=3, color=color)
+            ax.plot(np.full(len(seeds), i), seeds, "k.", markersize=3)
+        ax.set_xticks(range(len(values)))
+        ax.set_xticklabels([m.upper() for m in values], fontsize=8)
+        ax.set_title(task, fontsize=9)
+    for ax in list(axes.flat)[len(panels) :]:
+        ax.axis("off")
+    axes[0][0].set_ylabel("reward over η > 0")
+    fig.suptitle("reward over η > 0, 95% interval over seeds", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
 def summary_markdown(rows: list[dict]) -> str:
     lines = [
         "| claim | metric | holds | fails | undecided | not run |",
@@ -98,8 +142,9 @@ def summary_markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write(out: str, claims: list[dict], rows: list[dict]) -> None:
+def write(out: str, claims: list[dict], rows: list[dict], programs: dict) -> None:
     os.makedirs(out, exist_ok=True)
+    overview_figure(programs, os.path.join(out, "overview.png"))
     with open(os.path.join(out, "claims.csv"), "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
         writer.writeheader()
@@ -118,7 +163,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows = summary_rows(claims, programs)
     print(summary_markdown(rows), end="")
     if args.out:
-        write(args.out, claims, rows)
+        write(args.out, claims, rows, programs)
     return rows
 
 

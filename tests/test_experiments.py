@@ -578,6 +578,7 @@ def test_claims_pool_a_tasks_programs_over_folders_and_count_verdicts_per_claim(
     ]
     assert all(w["a_from"] == str(first) for w in written if w["claim"].startswith("bi"))
     assert "| bi > fa | reward | 1 (hopper) | 1 (ant) | 0 | 6 |" in (tmp_path / "out" / "summary.md").read_text()
+    assert (tmp_path / "out" / "overview.png").stat().st_size > 0
     with pytest.raises(SystemExit, match="task=hopper method=bi is in both"):
         claims.main([str(first), str(first / "hopper_bi.json")])
 
