@@ -112,7 +112,7 @@ def overview_figure(programs: dict[tuple[str, str], tuple[dict, str]], path: str
     cols = min(4, len(panels))
     rows = -(-len(panels) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.8 * rows), squeeze=False)
-    for ax, (task, values) in zip(axes.flat, panels.items()):
+    for ax, (task, values) in zip(list(axes.flat)[: len(panels)], panels.items(), strict=True):
         for i, (method, seeds) in enumerate(values.items()):
             mean, low, high = stats.interval(seeds)
             color = f"C{report.FIGURE_METHODS.index(method)}"  # one color a method in every panel
