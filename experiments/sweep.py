@@ -23,7 +23,7 @@ GAE is cut every 32 steps and bootstrapped from V (``results/paper_layout_cpu_ho
 on the CPU the Hopper oracle peaked as at 8 × 256 in 4 of 5 seeds). Every method's
 carried state is re-filtered once per epoch with that epoch's parameters
 (``refilter=epoch``; DR and ADR unroll their LSTM per minibatch, with no loop inside a
-32-step sequence: ``lstm_unroll=32``, the same values). An evaluation of 10
+32-step sequence on a GPU: ``lstm_unroll=32``, the same values, ``BACKEND_OVERRIDES``). An evaluation of 10
 episodes every 61 updates (16 in a run).
 
 ``--layout gpu`` is the earlier layout that kept the grid's sequential steps few: 256 envs ×
@@ -120,9 +120,6 @@ LAYOUTS = {
         update_epochs=10,
         lr_schedule="linear",
         refilter="epoch",
-        # DR/ADR's LSTM over each 32-step sequence without a loop (the same values and
-        # gradients): 0.863 instead of 1.224 s an update on an H200 (results/dr_lstm_unroll_h200/).
-        lstm_unroll=32,
         eval_every=61,
         num_eval_envs=10,
     ),
@@ -152,6 +149,29 @@ LAYOUTS = {
         num_eval_envs=4,
     ),
 }
+
+
+# Settings a layout takes on one backend only. They change a program's speed, never its
+# values, so a program's identity (`--state`) leaves them out and a state saved on a GPU
+# resumes on a CPU. DR/ADR's LSTM over each 32-step sequence without a loop (the same values
+# and gradients, tests/test_replay.py): 0.863 instead of 1.224 s an update on an H200
+# (results/dr_lstm_unroll_h200/), while on the CPU the unrolled program is the slower one
+# (Hopper's DR: 3.32 s an update unrolled against 0.77 s looped, results/dr_heads_after_scan_cpu/;
+# IDP's DR, 5 runs: 12.2 s unrolled beside another program, 1.96 s looped alone).
+BACKEND_OVERRIDES = {"paper": {"gpu": dict(lstm_unroll=32)}}
+
+
+def backend_overrides(layout: str, overrides: dict) -> dict:
+    """{backend: {key: value}}: the layout's per-backend settings that ``overrides`` (with
+    its ``--set``) leaves to it."""
+    per_backend = BACKEND_OVERRIDES.get(layout, {})
+    kept = {backend: {k: v for k, v in keys.items() if k not in overrides} for backend, keys in per_backend.items()}
+    return {backend: keys for backend, keys in kept.items() if keys}
+
+
+def on_backend(overrides: dict, per_backend: dict, backend: str) -> dict:
+    """``overrides`` with ``backend``'s settings from ``per_backend`` (``backend_overrides``)."""
+    return {**overrides, **per_backend.get(backend, {})}
 
 
 # Per-task changes to a layout, each found on the CPU before the task's GPU grid and applied
@@ -223,6 +243,7 @@ def run_program(
     sampled_episodes: int = 0,
     test_settings: tuple = (),
     select_by: str = "evaluation",
+    per_backend: dict | None = None,
 ) -> bool:
     """Trains and evaluates one (task, method) grid, one chunk of ``eval_every`` updates at a
     time (``experiments.resumable``); ``turn()`` wraps the device work, ``timing_turn()``
@@ -235,7 +256,9 @@ def run_program(
     the best parameters are also executed that many episodes with sampled actions, and each
     row gains their summary as ``sampled_*`` columns. With ``test_settings``
     (``evaluate.TestSetting``s) they are also executed under each, one ``tests`` row per run
-    and setting. Returns False if it paused before the end."""
+    and setting. ``per_backend`` (``backend_overrides``) adds the settings of the backend it
+    runs on to ``overrides``; the grid's identity is ``overrides`` alone. Returns False if it
+    paused before the end."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -244,7 +267,7 @@ def run_program(
     from bippo_jax.evaluate import make_protocol, record_episode, summarize, time_execution
     from experiments import resumable
 
-    config = make_config(overrides)
+    config = make_config(on_backend(overrides, per_backend or {}, jax.default_backend()))
     protocol = make_protocol(
         config, num_episodes, sampled_episodes=sampled_episodes, test_settings=test_settings, select_by=select_by
     )
@@ -432,6 +455,7 @@ def worker(args: argparse.Namespace) -> None:
             sampled_episodes=spec.get("sampled_episodes", 0),
             test_settings=tuple(TestSetting(*t) for t in spec.get("tests", [])),
             select_by=spec.get("select_by", "evaluation"),
+            per_backend=spec.get("per_backend"),
         )
     finally:  # a worker that failed must not keep the others' timings waiting
         trained()
@@ -655,6 +679,7 @@ def plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[dict
             | ({"sampled_episodes": args.sampled_episodes} if args.sampled_episodes else {})
             | ({"tests": [list(t) for t in tests]} if tests else {})
             | ({"select_by": args.select_by} if args.select_by != "evaluation" else {})
+            | ({"per_backend": per_backend} if (per_backend := backend_overrides(args.layout, overrides)) else {})
         )
     return specs
 

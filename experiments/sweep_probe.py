@@ -36,7 +36,16 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from experiments.sweep import LAYOUTS, TASKS, grid_inputs, parse_list, program_overrides, settings_for
+from experiments.sweep import (
+    LAYOUTS,
+    TASKS,
+    backend_overrides,
+    grid_inputs,
+    on_backend,
+    parse_list,
+    program_overrides,
+    settings_for,
+)
 
 
 def _timed(fn, *args) -> tuple[Any, float, float]:
@@ -160,11 +169,14 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv)
+    import jax
+
     from bippo_jax.config import ConfigError, make_config, parse_overrides
 
     settings = settings_for(args.method, args.eta_list, args.sigma_list, clean=True)
     try:  # every bad key or size is named here, before compiling
         overrides = program_overrides(args.layout, args.task, args.method, args.steps, parse_overrides(args.set))
+        overrides = on_backend(overrides, backend_overrides(args.layout, overrides), jax.default_backend())
         config = make_config(overrides)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -145,6 +145,32 @@ def test_sweep_only_picks_programs_of_the_grid():
             sweep.plan(parser, argparse.Namespace(**grid, only=bad))
 
 
+def test_the_paper_layout_unrolls_the_lstm_loop_on_a_gpu_only_and_yields_to_set():
+    from experiments import sweep
+
+    overrides = sweep.program_overrides("paper", "hopper", "dr", None, {})
+    per_backend = sweep.backend_overrides("paper", overrides)
+    assert per_backend == {"gpu": {"lstm_unroll": 32}}
+    assert make_config(sweep.on_backend(overrides, per_backend, "gpu")).lstm_unroll == 32
+    assert make_config(sweep.on_backend(overrides, per_backend, "cpu")).lstm_unroll == 1
+    # a --set names the key: the layout leaves it alone on every backend
+    chosen = sweep.program_overrides("paper", "hopper", "dr", None, {"lstm_unroll": 4})
+    assert sweep.backend_overrides("paper", chosen) == {}
+    assert sweep.backend_overrides("gpu", overrides) == {}
+    # the spec carries it beside the overrides, so the grid's identity (its overrides) is the
+    # same on every backend
+    parser = argparse.ArgumentParser()
+    grid = dict(
+        tasks="hopper", methods="dr", etas="0.3", sigmas="1", seeds=1, episodes=1, sampled_episodes=0,
+        no_clean=True, layout="paper", steps=None, set=[], mechanism="mar", test=[], select_by="evaluation",
+        only=None,
+    )  # fmt: skip
+    (spec,) = sweep.plan(parser, argparse.Namespace(**grid))
+    assert spec["per_backend"] == {"gpu": {"lstm_unroll": 32}} and "lstm_unroll" not in spec["overrides"]
+    (spec,) = sweep.plan(parser, argparse.Namespace(**grid | dict(set=["lstm_unroll=1"])))
+    assert "per_backend" not in spec and make_config(spec["overrides"]).lstm_unroll == 1
+
+
 def test_a_task_override_changes_its_task_only_and_yields_to_set():
     from experiments import report, sweep
 
