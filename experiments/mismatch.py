@@ -57,6 +57,23 @@ def _training(row: dict) -> Training:
     )
 
 
+def program_tests(program: dict) -> list[dict]:
+    """A sweep program's ``tests`` rows, each naming its training burst length: rows saved
+    before the ``train_burst_length`` column take it from the program's config (None unless
+    it trained under ``burst``), so such programs and newer ones of one training setting
+    pool into one group."""
+    config = program.get("config", {})
+    length = config.get("burst_length") if config.get("mechanism") == "burst" else None
+    rows = []
+    for row in program.get("tests", []):
+        if "train_burst_length" not in row:  # in the column's place, after test_mechanism
+            items = list(row.items())
+            at = next((i + 1 for i, (k, _) in enumerate(items) if k == "test_mechanism"), len(items))
+            row = dict(items[:at] + [("train_burst_length", length)] + items[at:])
+        rows.append(row)
+    return rows
+
+
 def per_seed(tests: list[dict], key: str) -> dict[tuple, list[float]]:
     """(task, train mechanism, train L, train η, σ, method, test mechanism, test η, L) → [value per seed]."""
     out: dict[tuple, list[float]] = defaultdict(list)

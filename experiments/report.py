@@ -381,7 +381,7 @@ def write_all(out: str) -> None:
         ):
             figures.append(f"episode_{task}.png")
     mismatch_figures, mismatch_lines = mismatch.write_all(
-        out, [t for p in programs for t in p.get("tests", [])], write_csv
+        out, [t for p in programs for t in mismatch.program_tests(p)], write_csv
     )
     figures += mismatch_figures
     table = table1(rows, curves, train_curves)

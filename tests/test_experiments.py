@@ -475,6 +475,26 @@ def test_mismatch_claims_compare_bi_per_test_setting_and_its_drop_with_burst_len
         assert len(list(csv.DictReader(f))) == len(tests)
 
 
+def test_tests_rows_saved_before_the_train_burst_length_column_take_it_from_the_config():
+    from experiments import mismatch
+
+    old = _test_row("bi", 0, "burst", 0.3, 5.0, 10.0, 0.1) | dict(train_mechanism="burst")
+    new = old | dict(method="dr", train_burst_length=20.0)
+    under_bursts = dict(config=dict(mechanism="burst", burst_length=20.0))
+    (filled,) = mismatch.program_tests(under_bursts | dict(tests=[old]))
+    assert filled["train_burst_length"] == 20.0
+    keys = list(filled)
+    assert keys.index("train_burst_length") == keys.index("test_mechanism") + 1 and set(keys) - set(old) == {
+        "train_burst_length"
+    }
+    assert mismatch.program_tests(under_bursts | dict(tests=[new])) == [new]  # a newer row as it is
+    under_mcar = dict(config=dict(mechanism="mcar", burst_length=20.0), tests=[old | dict(train_mechanism="mcar")])
+    assert mismatch.program_tests(under_mcar)[0]["train_burst_length"] is None
+    # the old and the new program's rows pool into one training setting
+    rows = mismatch.program_tests(under_bursts | dict(tests=[old])) + [new]
+    assert len({mismatch._training(r) for r in rows}) == 1
+
+
 def test_sweep_parses_test_settings_and_refuses_bad_ones_by_name():
     from bippo_jax.config import ConfigError
     from bippo_jax.evaluate import TestSetting
