@@ -257,6 +257,25 @@ def filter_step(
     return Belief(new_mean, new_cov), prior, log_lik
 
 
+def is_finite(belief: Belief) -> jax.Array:
+    """[] bool: every entry of the mean and the covariance is finite."""
+    return jnp.all(jnp.isfinite(belief.mean)) & jnp.all(jnp.isfinite(belief.cov))
+
+
+def finite_or(belief: Belief, fallback: Belief) -> tuple[Belief, jax.Array]:
+    """``belief`` where it is finite, else ``fallback``; and a [] float flag, 1.0 where it fell back.
+
+    A float32 update can fail where exact arithmetic would not (a Cholesky factor of an S
+    whose conditioning float32 cannot hold comes out NaN, e.g. with Σε = 0 and an
+    ill-conditioned Σ̃), and a NaN belief would reach the policy, its actions and the
+    simulator, whose solver then runs to its iteration caps: under ``vmap`` every run of a
+    program waits for that one. BI-PPO keeps b̃_t in place of such a b_t (the step's
+    observation left out) and b̃_1 where b̃_t is non-finite too (``methods.bi``)."""
+    ok = is_finite(belief)
+    kept = jax.tree.map(lambda a, b: jnp.where(ok, a, b), belief, fallback)
+    return kept, 1.0 - ok.astype(belief.mean.dtype)
+
+
 def predict_prior(
     predict_fn: PredictFn, initial: Belief, previous: Belief, prev_action: jax.Array, is_first: jax.Array
 ) -> Belief:

@@ -62,6 +62,7 @@ class Transition(NamedTuple):
     termination: jax.Array  # [] float
     truncation: jax.Array  # [] float
     imputation_sq_error: jax.Array  # mean_i (ŝ_t,i − s_t,i)², normalized units
+    belief_fallback: jax.Array  # [] 1.0 where the imputer kept a fallback state (Imputation.fallback)
     # (state, extra) the actor-critic acted on, when kept (``model_epochs`` > 0: the update's
     # actor-critic phase learns on them with the model held fixed); else None
     policy_input: tuple[jax.Array, jax.Array] | None = None
@@ -78,6 +79,11 @@ class EpisodeStats(NamedTuple):
 def noise_variance(norm: normalization.NormStats, sigma: jax.Array) -> jax.Array:
     """diag(Σε) in normalized units: (σ·0.01 / std_i)²."""
     return (corruption.noise_std(sigma) / normalization.std(norm)) ** 2
+
+
+def fallback_flags(fallback: jax.Array | None, like: jax.Array) -> jax.Array:
+    """[B] float: the imputer's fallback flags, or zeros for a method that never falls back."""
+    return jnp.zeros(like.shape, jnp.float32) if fallback is None else fallback.astype(jnp.float32)
 
 
 def draw_observation(key, clean_obs, prev_obs, prev_action, prev_mask, first, setting: Corruption):
@@ -200,6 +206,7 @@ def env_step(
         termination=termination,
         truncation=truncation,
         imputation_sq_error=jnp.mean((out.imputation.imputed - inp.clean_obs) ** 2, axis=-1),
+        belief_fallback=fallback_flags(out.imputation.fallback, done),
         policy_input=(out.imputation.state, out.imputation.extra) if keep_policy_input else None,
         state_before=carry.agent_state if keep_state_before else None,
     )

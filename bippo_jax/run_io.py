@@ -112,8 +112,10 @@ def first_failure(metrics: Mapping[str, np.ndarray], order: Sequence[str] = ()) 
 def extend_history(history: Mapping[str, np.ndarray], new: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """``history`` (name -> [runs, updates so far]) with ``new`` ([runs, more]) appended on
     axis 1. A metric that ``history`` lacks, saved before the metric existed, reads 0 there:
-    only ``skipped_steps`` was added so, and a run saved before it whose parameters stayed
-    finite skipped no step (a NaN/Inf gradient made every parameter NaN then)."""
+    only ``skipped_steps`` and ``belief_fallbacks`` were added so. A run saved before the
+    first whose parameters stayed finite skipped no step (a NaN/Inf gradient made every
+    parameter NaN then); one saved before the second whose imputer state stayed finite never
+    fell back (a non-finite belief was carried on then, and ``imputer_state_finite`` says so)."""
     if not history:
         return dict(new)
     updates_so_far = np.asarray(next(iter(history.values()))).shape[1]

@@ -204,6 +204,21 @@ def _warn_skipped(skipped: np.ndarray | None, first: int, progress) -> None:
     )
 
 
+def _warn_fallbacks(fallbacks: np.ndarray | None, first: int, progress) -> None:
+    """A line on stderr when BI-PPO's belief came out non-finite in some of a chunk's rollout
+    steps and was replaced (``belief.finite_or``): the run goes on, but its filter failed."""
+    if fallbacks is None or not np.any(fallbacks > 0):
+        return
+    progress.flush()
+    updates = np.flatnonzero(np.any(fallbacks > 0, axis=0)) + first
+    print(
+        f"warning: a non-finite belief was replaced in {len(updates)} update(s) from update {updates[0]} "
+        f"(largest fraction of an update's rollout steps: {float(np.max(fallbacks)):.3g}; "
+        "metric belief_fallbacks)",
+        file=sys.stderr,
+    )
+
+
 def _describe_failure(name: str, state: TrainState) -> str:
     if name == "params_finite":
         return f"the parameters (first non-finite leaf at the chunk's end: {_nonfinite_leaf(state.params)})"
@@ -341,6 +356,7 @@ def _train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | Non
                 )
                 return FAILED
             _warn_skipped(metrics.get("skipped_steps"), first, progress)
+            _warn_fallbacks(metrics.get("belief_fallbacks"), first, progress)
             run.state = new_state
             with _signals_held():
                 run.save()

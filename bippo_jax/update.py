@@ -54,10 +54,12 @@ LOSS_METRICS = ("policy_objective", "value_loss", "model_nll", "entropy", "appro
 METRIC_NAMES = (
     ("env_steps", "episode_return", "episodes")
     + LOSS_METRICS
-    + ("imputation_mse", "missing_fraction", "grad_norm", "skipped_steps")
+    + ("imputation_mse", "missing_fraction", "grad_norm", "skipped_steps", "belief_fallbacks")
 )
 # skipped_steps: the fraction of the update's gradient steps whose gradient was not finite and
 # that therefore left the parameters and the optimizer state as they were (``finite_step``).
+# belief_fallbacks: the fraction of the rollout's steps whose new imputer state came out
+# non-finite and was replaced by a finite one (BI-PPO: ``belief.finite_or``).
 # Health flags (1.0 = every entry finite), checked on the host between chunks to name where a
 # NaN/Inf first appeared: the networks' parameters after the update, and the imputer state
 # (BI-PPO's beliefs) carried out of the rollout.
@@ -615,6 +617,7 @@ def finish(
         episode_return=last_return,
         episodes=episodes.count,
         imputation_mse=jnp.mean(t.imputation_sq_error),
+        belief_fallbacks=jnp.mean(t.belief_fallback),
         missing_fraction=1.0 - jnp.mean(t.inp.mask.astype(jnp.float32)),
         eval_return=eval_return,
         params_finite=all_finite(params),

@@ -60,14 +60,24 @@ def _stack_records(records: ChunkRecord | None, new: ChunkRecord) -> ChunkRecord
     return ChunkRecord(metrics, *rest)
 
 
+_NOTES = (
+    ("skipped_steps", "skipped a NaN/Inf gradient step"),  # update.finite_step
+    ("belief_fallbacks", "replaced a non-finite belief"),  # belief.finite_or
+)
+
+
 def _skipped_note(metrics: dict[str, np.ndarray]) -> str:
     """For a chunk's log line: ", runs 3, 17 skipped a NaN/Inf gradient step" where runs did
-    (``update.finite_step``), else "" (also for a record saved before the metric)."""
-    skipped = np.asarray(metrics.get("skipped_steps", 0.0))
-    if not np.any(skipped > 0):
-        return ""
-    runs = np.flatnonzero(np.any(skipped.reshape(skipped.shape[0], -1) > 0, axis=1))
-    return f", runs {', '.join(map(str, runs))} skipped a NaN/Inf gradient step"
+    (``update.finite_step``), and ", runs 40 replaced a non-finite belief" where BI-PPO's belief
+    fell back (``belief.finite_or``); "" where none did (also for a record saved before the
+    metrics)."""
+    notes = []
+    for name, what in _NOTES:
+        flags = np.asarray(metrics.get(name, 0.0))
+        if np.any(flags > 0):
+            runs = np.flatnonzero(np.any(flags.reshape(flags.shape[0], -1) > 0, axis=1))
+            notes.append(f", runs {', '.join(map(str, runs))} {what}")
+    return "".join(notes)
 
 
 def _record_arrays(records: ChunkRecord) -> dict[str, np.ndarray]:

@@ -87,6 +87,7 @@ def data(config, agent, old_params, brax_net, seed=0):
         termination=termination,
         truncation=truncation,
         imputation_sq_error=zeros,
+        belief_fallback=zeros,
     )
     ours = Batch(
         transitions=transitions,

@@ -171,10 +171,28 @@ def _poison_value_head(state):
     return state._replace(params=params)
 
 
+def test_a_nan_belief_carried_into_a_rollout_is_replaced_counted_and_the_run_goes_on(
+    uninterrupted, abstract_state, tmp_path, capsys
+):
+    """``belief.finite_or``: BI-PPO's NaN carried beliefs restart the filter from b̃_1, the
+    update's ``belief_fallbacks`` says how many steps did, and training finishes."""
+    run_dir = copy_truncated(uninterrupted, tmp_path / "nan_belief", keep_update=2)
+    (good,) = checkpoint.list_checkpoints(run_dir)
+    state, metrics, meta = checkpoint.restore(good.path, abstract_state)
+    shutil.rmtree(good.path)
+    poisoned = _poison_beliefs(state)
+    checkpoint.save(run_dir, poisoned, update=2, score=0.0, config=meta["config"], metrics=metrics, keep=10)
+    assert main([f"resume={run_dir}"]) == 0
+    assert "non-finite belief was replaced in 1 update(s) from update 3" in capsys.readouterr().err
+    _, metrics, _ = checkpoint.restore(checkpoint.find(run_dir).path, abstract_state)
+    fallbacks = np.asarray(metrics["belief_fallbacks"]).reshape(-1)
+    assert fallbacks[2] > 0 and np.all(fallbacks[3:] == 0)  # each env's first step, once
+    assert np.all(np.asarray(metrics["imputer_state_finite"]) == 1.0)
+
+
 @pytest.mark.parametrize(
     "poison, named",
     [
-        (_poison_beliefs, "the imputer state (BI-PPO's beliefs) carried by the rollout"),
         (_poison_value_head, "policy_objective"),  # V = Inf: the advantages, so the first loss, are NaN
     ],
 )

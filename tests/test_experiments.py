@@ -637,3 +637,8 @@ def test_a_grid_chunk_line_names_the_runs_that_skipped_a_step():
     skipped[3, 10] = 0.01
     assert _skipped_note({"skipped_steps": skipped}) == ", runs 3 skipped a NaN/Inf gradient step"
     assert _skipped_note({}) == ""  # a record saved before the metric
+    fallbacks = np.zeros((4, 61))
+    fallbacks[1, 3] = 0.5
+    assert _skipped_note({"skipped_steps": skipped, "belief_fallbacks": fallbacks}) == (
+        ", runs 3 skipped a NaN/Inf gradient step, runs 1 replaced a non-finite belief"
+    )

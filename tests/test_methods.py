@@ -55,6 +55,35 @@ def test_bi_belief_follows_observed_dimensions_and_keeps_uncertainty_on_missing_
     assert std[2] > 0.5 and np.all(std[mask == 1] < 0.01)
 
 
+def test_a_non_finite_belief_falls_back_to_the_prior_or_restarts_and_is_flagged():
+    """``belief.finite_or``: an update float32 cannot carry out (here an indefinite S: a
+    negative noise variance makes its Cholesky factor NaN) keeps b̃_t, the belief of a step
+    whose observation is missing, and scores nothing; a non-finite carried belief restarts."""
+    agent = make_agent(make_config({"method": "bi"}), D, A)
+    params = agent.init(jax.random.PRNGKey(2))
+    carried = Belief(mean=jnp.array([0.3, -0.2, 0.1, 0.0]), cov=jnp.eye(D) * 0.1)
+    seen = step_input(np.array([1.0, -1.0, 0.5, 0.2]), np.ones(D), False)
+    state, out = agent.step(params, carried, seen, jnp.full((D,), 1e-4))
+    assert bool(jnp.all(jnp.isfinite(state.mean))) and float(out.imputation.fallback) == 0.0
+
+    state, out = agent.step(params, carried, seen, jnp.full((D,), -10.0))
+    prior, _ = agent.step(params, carried, step_input(np.zeros(D), np.zeros(D), False), jnp.full((D,), 1e-4))
+    assert float(out.imputation.fallback) == 1.0
+    np.testing.assert_array_equal(state.mean, prior.mean)  # everything missing: b_t = b̃_t
+    np.testing.assert_array_equal(state.cov, prior.cov)
+    assert bool(jnp.all(jnp.isfinite(out.imputation.extra)))  # the policy never sees the NaN
+    assert float(out.imputation.loss) == 0.0  # nor the model loss its likelihood
+
+    # a non-finite carried belief restarts the filter from b̃_1, as at an episode start
+    overflowed = Belief(mean=jnp.full((D,), jnp.inf), cov=jnp.eye(D))
+    state, out = agent.step(params, overflowed, seen, jnp.full((D,), 1e-4))
+    restart, restart_out = agent.step(params, carried, seen._replace(is_first=jnp.asarray(True)), jnp.full((D,), 1e-4))
+    assert float(out.imputation.fallback) == 1.0 and float(restart_out.imputation.fallback) == 0.0
+    np.testing.assert_array_equal(state.mean, restart.mean)
+    np.testing.assert_array_equal(state.cov, restart.cov)
+    np.testing.assert_array_equal(out.imputation.loss, restart_out.imputation.loss)
+
+
 def test_bi_renormalize_keeps_the_raw_space_belief():
     imputer = BeliefImputer()
     rng = np.random.default_rng(0)

@@ -178,3 +178,8 @@ def test_the_trainer_warns_when_a_chunk_skipped_a_gradient_step(capsys):
     runner._warn_skipped(skipped, 11, Progress())
     err = capsys.readouterr().err
     assert "in 2 update(s) from update 13" in err and "0.00625" in err
+    runner._warn_fallbacks(np.zeros((2, 5)), 11, Progress())
+    assert capsys.readouterr().err == ""
+    runner._warn_fallbacks(skipped, 11, Progress())
+    err = capsys.readouterr().err
+    assert "non-finite belief was replaced in 2 update(s) from update 13" in err

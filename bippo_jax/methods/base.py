@@ -41,6 +41,9 @@ class Imputation(NamedTuple):
     extra: jax.Array  # [E] extra input of the policy and value heads (may be empty)
     imputed: jax.Array  # [D] the method's estimate of s_t (for the imputation MSE)
     loss: jax.Array  # [] this step's own loss term (0 for methods without one)
+    # [] 1.0 where the step's state came out non-finite and the method kept a fallback
+    # instead (BI-PPO: ``belief.finite_or``); None for methods that never fall back
+    fallback: jax.Array | None = None
 
 
 FirstLayer = Callable[[jax.Array], jax.Array]

@@ -35,6 +35,7 @@ from bippo_jax import normalization
 from bippo_jax.belief import (
     Belief,
     filter_step,
+    finite_or,
     log_likelihood_in_form,
     precise_matmul,
     predict_prior,
@@ -60,6 +61,12 @@ def uncertainty_features(kind: str, cov: jax.Array) -> jax.Array:
         rows, cols = np.tril_indices(dim)
         return jnp.linalg.cholesky(cov + jitter)[rows, cols]
     raise ValueError(f"unknown belief_features {kind!r}; allowed: mean, diag, cholesky")
+
+
+def scored(log_lik: jax.Array) -> jax.Array:
+    """A step's log-likelihood for the model loss: 0 where float32 could not compute it (its
+    update failed, ``belief.finite_or``), so one such step does not make the loss NaN."""
+    return jnp.where(jnp.isfinite(log_lik), log_lik, 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,29 +127,36 @@ class BeliefImputer:
         init_mean, init_chol = initial_module.apply(params["initial"])
         return predict, Belief(init_mean, precise_matmul(init_chol, init_chol.T))
 
-    def _imputation(self, posterior: Belief, log_lik) -> Imputation:
+    def _imputation(self, posterior: Belief, log_lik, fallback=None) -> Imputation:
         shown = jax.lax.stop_gradient(posterior)
         return Imputation(
             state=shown.mean,
             extra=uncertainty_features(self.belief_features, shown.cov),
             imputed=shown.mean,
             loss=-log_lik,
+            fallback=fallback,
         )
 
     def step(self, params, state: Belief, inp: StepInput, noise_var, first_layer):
         predict, initial = self.predict_fn(params, inp.obs.shape[-1], first_layer)
-        posterior, _prior, log_lik = filter_step(
+        # A non-finite belief never reaches the policy or the next step (belief.finite_or):
+        # a carried one restarts the filter as at an episode start, a failed update keeps
+        # b̃_t (or b̃_1), and that step's likelihood leaves the loss (if its NaN still reaches
+        # the gradient, update.finite_step skips the step). ``fallback`` counts both.
+        carried, restarted = finite_or(jax.lax.stop_gradient(state), initial)
+        posterior, prior, log_lik = filter_step(
             predict,
             initial,
-            jax.lax.stop_gradient(state),
+            carried,
             inp.obs,
             inp.mask,
             inp.prev_action,
-            inp.is_first,
+            inp.is_first | (restarted > 0),
             jnp.diag(noise_var),
             self.kalman_update,
         )
-        return posterior, self._imputation(posterior, log_lik)
+        posterior, failed = finite_or(posterior, finite_or(prior, initial)[0])
+        return posterior, self._imputation(posterior, scored(log_lik), jnp.maximum(restarted, failed))
 
     def replay_step(self, params, state: Belief, posterior: Belief, inp: StepInput, noise_var, first_layer):
         """``step``'s imputation when its posterior b_t is already known, computed with the
@@ -152,11 +166,12 @@ class BeliefImputer:
         of a vector, without the gain's D right-hand sides or the Joseph form's products.
         """
         predict, initial = self.predict_fn(params, inp.obs.shape[-1], first_layer)
-        prior = predict_prior(predict, initial, jax.lax.stop_gradient(state), inp.prev_action, inp.is_first)
+        carried, restarted = finite_or(jax.lax.stop_gradient(state), initial)  # as ``step``
+        prior = predict_prior(predict, initial, carried, inp.prev_action, inp.is_first | (restarted > 0))
         log_lik = log_likelihood_in_form(
             self.kalman_update, inp.obs, inp.mask, prior.mean, prior.cov, jnp.diag(noise_var)
         )
-        return self._imputation(posterior, log_lik)
+        return self._imputation(posterior, scored(log_lik), jnp.zeros((), posterior.mean.dtype))
 
     def renormalize(self, state: Belief, old, new):
         """z' = (m_old + s_old z − m_new) / s_new and Σ' = r Σ rᵀ with r = s_old / s_new."""
