@@ -642,3 +642,19 @@ def test_a_grid_chunk_line_names_the_runs_that_skipped_a_step():
     assert _skipped_note({"skipped_steps": skipped, "belief_fallbacks": fallbacks}) == (
         ", runs 3 skipped a NaN/Inf gradient step, runs 1 replaced a non-finite belief"
     )
+
+
+def test_prior_conditioning_spectrum_finds_directions_below_the_update_jitter():
+    """``experiments.prior_conditioning.spectrum``: eigenvalues against numpy's on hand-made
+    covariances, and the jitter test against ``belief.update_jitter`` (10 ulp of the mean
+    variance): a well-conditioned Σ̃ is above it, one with variances 10² and 10⁻⁸ is not."""
+    from experiments.prior_conditioning import spectrum
+
+    rotation = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0]
+    covs = np.stack([np.eye(3), rotation @ np.diag([1e2, 1.0, 1e-8]) @ rotation.T])
+    rows = [spectrum(c[None]) for c in covs]
+    assert rows[0] == {"min_eig": 1.0, "max_eig": 1.0, "condition": 1.0, "below_jitter": 0.0}
+    np.testing.assert_allclose(rows[1]["min_eig"], 1e-8, rtol=1e-6)
+    np.testing.assert_allclose(rows[1]["max_eig"], 1e2, rtol=1e-12)
+    assert rows[1]["below_jitter"] == 1.0  # 1e-8 < 10 · 1.19e-7 · (101 / 3)
+    assert spectrum(covs)["below_jitter"] == 0.5
