@@ -74,16 +74,22 @@ def program_spectra(program_dir: str) -> list[dict]:
     runs = [(eta, sigma, seed) for eta, sigma in identity["settings"] for seed in range(identity["num_seeds"])]
     rows = []
     for index, (eta, sigma, seed) in enumerate(runs):
-        params = jax.tree.map(lambda x: jnp.asarray(x[index]), saved["params"])
+        params = jax.tree.map(lambda x, i=index: jnp.asarray(x[i]), saved["params"])
         mean, cov = (jnp.asarray(beliefs[k][index]) for k in ("mean", "cov"))
         row = {"run": index, "eta": eta, "sigma": sigma, "seed": seed, "update": found.update}
         if not (np.isfinite(np.asarray(mean)).all() and np.isfinite(np.asarray(cov)).all()):
             rows.append(row | {"finite": False})
             continue
-        predict, _ = agent.imputer.predict_fn(params["imputer"], dim, agent.first_layer_fn(params))
-        prior = jax.vmap(lambda m, c: predict(Belief(m, c), jnp.zeros(action_dim)))(mean, cov)
-        rows.append(row | {"finite": True} | spectrum(np.asarray(prior.cov)))
+        rows.append(row | {"finite": True} | spectrum(predicted_covariances(agent, params, mean, cov)))
     return rows
+
+
+def predicted_covariances(agent, params, means: jax.Array, covs: jax.Array) -> np.ndarray:
+    """Σ̃ [N, D, D] of f(b, a = 0) for the beliefs b = N(means[n], covs[n]) under ``params``."""
+    dim, action_dim = means.shape[-1], agent.action_dim
+    predict, _ = agent.imputer.predict_fn(params["imputer"], dim, agent.first_layer_fn(params))
+    prior = jax.vmap(lambda m, c: predict(Belief(m, c), jnp.zeros(action_dim)))(means, covs)
+    return np.asarray(prior.cov)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
