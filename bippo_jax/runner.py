@@ -188,33 +188,32 @@ def _nonfinite_leaf(tree: Any) -> str:
     return "?"
 
 
-def _warn_skipped(skipped: np.ndarray | None, first: int, progress) -> None:
-    """A line on stderr when some of a chunk's gradient steps were skipped (a NaN/Inf
-    gradient, ``update.finite_step``): training goes on, but a run that skips often is not
-    learning what its metrics suggest."""
-    if skipped is None or not np.any(skipped > 0):
-        return
-    progress.flush()
-    updates = np.flatnonzero(np.any(skipped > 0, axis=0)) + first
-    print(
-        f"warning: a NaN/Inf gradient was skipped in {len(updates)} update(s) from update {updates[0]} "
-        f"(largest fraction of an update's steps skipped: {float(np.max(skipped)):.3g}); "
-        "the parameters stayed finite (metric skipped_steps)",
-        file=sys.stderr,
-    )
+# metric: (what happened, how the fraction reads, what it means for the run)
+_WARNINGS = {
+    "skipped_steps": (
+        "a NaN/Inf gradient was skipped",  # update.finite_step
+        "largest fraction of an update's steps skipped",
+        "the parameters stayed finite",
+    ),
+    "belief_fallbacks": (
+        "a non-finite belief was replaced",  # belief.finite_or
+        "largest fraction of an update's rollout steps",
+        "the run goes on, but its filter failed",
+    ),
+}
 
 
-def _warn_fallbacks(fallbacks: np.ndarray | None, first: int, progress) -> None:
-    """A line on stderr when BI-PPO's belief came out non-finite in some of a chunk's rollout
-    steps and was replaced (``belief.finite_or``): the run goes on, but its filter failed."""
-    if fallbacks is None or not np.any(fallbacks > 0):
+def _warn_nonfinite(name: str, flags: np.ndarray | None, first: int, progress) -> None:
+    """A line on stderr when some of a chunk's updates had ``name`` > 0 (``_WARNINGS``):
+    training goes on, but a run that does so often is not learning what its metrics suggest."""
+    if flags is None or not np.any(flags > 0):
         return
+    what, fraction, meaning = _WARNINGS[name]
     progress.flush()
-    updates = np.flatnonzero(np.any(fallbacks > 0, axis=0)) + first
+    updates = np.flatnonzero(np.any(flags > 0, axis=0)) + first
     print(
-        f"warning: a non-finite belief was replaced in {len(updates)} update(s) from update {updates[0]} "
-        f"(largest fraction of an update's rollout steps: {float(np.max(fallbacks)):.3g}; "
-        "metric belief_fallbacks)",
+        f"warning: {what} in {len(updates)} update(s) from update {updates[0]} "
+        f"({fraction}: {float(np.max(flags)):.3g}); {meaning} (metric {name})",
         file=sys.stderr,
     )
 
@@ -355,8 +354,8 @@ def _train(config: Config, run_dir: str, resume: checkpoint.CheckpointInfo | Non
                     file=sys.stderr,
                 )
                 return FAILED
-            _warn_skipped(metrics.get("skipped_steps"), first, progress)
-            _warn_fallbacks(metrics.get("belief_fallbacks"), first, progress)
+            for name in _WARNINGS:
+                _warn_nonfinite(name, metrics.get(name), first, progress)
             run.state = new_state
             with _signals_held():
                 run.save()

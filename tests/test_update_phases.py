@@ -171,15 +171,15 @@ def test_the_trainer_warns_when_a_chunk_skipped_a_gradient_step(capsys):
         def flush(self):
             pass
 
-    runner._warn_skipped(np.zeros((2, 5)), 11, Progress())
+    runner._warn_nonfinite("skipped_steps", np.zeros((2, 5)), 11, Progress())
     assert capsys.readouterr().err == ""
     skipped = np.zeros((2, 5))
     skipped[1, 2], skipped[0, 4] = 1 / 320, 2 / 320
-    runner._warn_skipped(skipped, 11, Progress())
+    runner._warn_nonfinite("skipped_steps", skipped, 11, Progress())
     err = capsys.readouterr().err
     assert "in 2 update(s) from update 13" in err and "0.00625" in err
-    runner._warn_fallbacks(np.zeros((2, 5)), 11, Progress())
+    runner._warn_nonfinite("belief_fallbacks", np.zeros((2, 5)), 11, Progress())
     assert capsys.readouterr().err == ""
-    runner._warn_fallbacks(skipped, 11, Progress())
+    runner._warn_nonfinite("belief_fallbacks", skipped, 11, Progress())
     err = capsys.readouterr().err
     assert "non-finite belief was replaced in 2 update(s) from update 13" in err
