@@ -54,6 +54,11 @@ MEANINGS: dict[str, str] = {
         "factorization; exact since Σε is diagonal)"
     ),
     "min_std": "floor of the transition Cholesky diagonal (normalized units)",
+    "noise_floor": (
+        "floor of the observation-noise std BI-PPO's filter assumes (normalized units): Σε = "
+        "diag(max(σᵢ², floor²)); 0 = the paper's Σε, under which σ = 0 observations are exact and "
+        "the likelihood unbounded"
+    ),
     "num_imputations": "K, imputations `bmi` draws per step (the action means are averaged)",
     "lstm_size": "LSTM units of `dr` and `adr`",
     "lstm_unroll": (
@@ -198,6 +203,7 @@ SECTIONS: dict[str, tuple[str, ...]] = {
         "predict_covariance",
         "kalman_update",
         "min_std",
+        "noise_floor",
         "num_imputations",
         "lstm_size",
         "lstm_unroll",

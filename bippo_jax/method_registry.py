@@ -37,6 +37,7 @@ BUILT_IN = (
         config_keys=(
             "model_hidden_size",
             "min_std",
+            "noise_floor",
             "belief_features",
             "share_first_layer",
             "predict_covariance",

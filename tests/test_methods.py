@@ -281,3 +281,21 @@ def test_bi_kalman_update_forms_give_the_same_step_and_gradients(form):
     assert any(float(jnp.max(jnp.abs(g))) > 1e-3 for g in leaves_j)  # the loss reaches the parameters
     for g_s, g_j in zip(leaves_s, leaves_j, strict=True):
         np.testing.assert_allclose(g_s, g_j, rtol=1e-8, atol=1e-11)
+
+
+def test_bi_noise_floor_is_the_filters_least_observation_noise():
+    """``noise_floor`` f: the filter assumes Σε = diag(max(σᵢ², f²)), so exact observations
+    (σ = 0) are filtered as if their noise were f, and a larger σ is kept; 0 changes nothing."""
+    floored = make_agent(make_config({"method": "bi", "noise_floor": 0.01}), D, A)
+    plain = make_agent(make_config({"method": "bi"}), D, A)
+    params = plain.init(jax.random.PRNGKey(3))
+    carried = Belief(mean=jnp.array([0.3, -0.2, 0.1, 0.0]), cov=jnp.eye(D) * 0.1)
+    seen = step_input(np.array([1.0, -1.0, 0.5, 0.2]), np.array([1, 1, 0, 1]), False)
+    noise = jnp.array([0.0, 1e-6, 4e-4, 1e-2])
+    got = floored.step(params, carried, seen, noise)
+    want = plain.step(params, carried, seen, jnp.array([1e-4, 1e-4, 4e-4, 1e-2]))
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(a, b)
+    exact = plain.step(params, carried, seen, jnp.zeros(D))[0]
+    np.testing.assert_allclose(exact.mean[np.array([0, 1, 3])], [1.0, -1.0, 0.2], atol=1e-5)
+    assert float(jnp.abs(got[0].mean - exact.mean).max()) > 1e-4  # the floor is felt

@@ -73,6 +73,7 @@ def scored(log_lik: jax.Array) -> jax.Array:
 class BeliefImputer:
     hidden: int = 64
     min_std: float = 1e-3
+    noise_floor: float = 0.0  # Σε = diag(max(σᵢ², floor²)); see ``noise_cov``
     belief_features: str = "diag"
     share_first_layer: bool = True
     predict_covariance: str = "model"  # "model" (the paper) or "linearized" (EKF), see the module doc
@@ -137,6 +138,12 @@ class BeliefImputer:
             fallback=fallback,
         )
 
+    def noise_cov(self, noise_var: jax.Array) -> jax.Array:
+        """Σε the filter assumes: diag(max(σᵢ², floor²)). With exact observations (σ = 0) and no
+        floor the model's likelihood is unbounded, and on InvertedDoublePendulum its Σ̃ reached
+        condition numbers float32 cannot factor (experiments/results/paper_layout_grid_idp/)."""
+        return jnp.diag(jnp.maximum(noise_var, self.noise_floor**2))
+
     def step(self, params, state: Belief, inp: StepInput, noise_var, first_layer):
         predict, initial = self.predict_fn(params, inp.obs.shape[-1], first_layer)
         # A non-finite belief never reaches the policy or the next step (belief.finite_or):
@@ -152,7 +159,7 @@ class BeliefImputer:
             inp.mask,
             inp.prev_action,
             inp.is_first | (restarted > 0),
-            jnp.diag(noise_var),
+            self.noise_cov(noise_var),
             self.kalman_update,
         )
         posterior, failed = finite_or(posterior, finite_or(prior, initial)[0])
@@ -169,7 +176,7 @@ class BeliefImputer:
         carried, restarted = finite_or(jax.lax.stop_gradient(state), initial)  # as ``step``
         prior = predict_prior(predict, initial, carried, inp.prev_action, inp.is_first | (restarted > 0))
         log_lik = log_likelihood_in_form(
-            self.kalman_update, inp.obs, inp.mask, prior.mean, prior.cov, jnp.diag(noise_var)
+            self.kalman_update, inp.obs, inp.mask, prior.mean, prior.cov, self.noise_cov(noise_var)
         )
         return self._imputation(posterior, scored(log_lik), jnp.zeros((), posterior.mean.dtype))
 
@@ -184,6 +191,7 @@ def from_config(config) -> BeliefImputer:
     return BeliefImputer(
         hidden=config.model_hidden,
         min_std=config.min_std,
+        noise_floor=config.noise_floor,
         belief_features=config.belief_features,
         share_first_layer=config.share_first_layer,
         predict_covariance=config.predict_covariance,
