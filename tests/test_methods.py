@@ -56,9 +56,10 @@ def test_bi_belief_follows_observed_dimensions_and_keeps_uncertainty_on_missing_
 
 
 def test_a_non_finite_belief_falls_back_to_the_prior_or_restarts_and_is_flagged():
-    """``belief.finite_or``: an update float32 cannot carry out (here an indefinite S: a
-    negative noise variance makes its Cholesky factor NaN) keeps b̃_t, the belief of a step
-    whose observation is missing, and scores nothing; a non-finite carried belief restarts."""
+    """``belief.finite_or``: an update that comes out non-finite (float32's Cholesky factor of
+    an indefinite S in the runs; here, to force it, a NaN in an observed slot) keeps b̃_t, the
+    belief of a step whose observation is missing, and scores nothing; a non-finite carried
+    belief restarts."""
     agent = make_agent(make_config({"method": "bi"}), D, A)
     params = agent.init(jax.random.PRNGKey(2))
     carried = Belief(mean=jnp.array([0.3, -0.2, 0.1, 0.0]), cov=jnp.eye(D) * 0.1)
@@ -66,7 +67,8 @@ def test_a_non_finite_belief_falls_back_to_the_prior_or_restarts_and_is_flagged(
     state, out = agent.step(params, carried, seen, jnp.full((D,), 1e-4))
     assert bool(jnp.all(jnp.isfinite(state.mean))) and float(out.imputation.fallback) == 0.0
 
-    state, out = agent.step(params, carried, seen, jnp.full((D,), -10.0))
+    unusable = seen._replace(obs=seen.obs.at[1].set(jnp.nan))  # an update that cannot be computed
+    state, out = agent.step(params, carried, unusable, jnp.full((D,), 1e-4))
     prior, _ = agent.step(params, carried, step_input(np.zeros(D), np.zeros(D), False), jnp.full((D,), 1e-4))
     assert float(out.imputation.fallback) == 1.0
     np.testing.assert_array_equal(state.mean, prior.mean)  # everything missing: b_t = b̃_t
