@@ -111,6 +111,7 @@ class Config:
     kalman_update: str = "whitened"
     min_std: float = 1e-3
     noise_floor: float = 0.0
+    min_variance: float = 0.0
     num_imputations: int = 5
     lstm_size: int = 64
     lstm_unroll: int = 1
@@ -506,6 +507,7 @@ def _domains() -> dict[str, Domain]:
         "kalman_update": d.choice(KALMAN_UPDATE),
         "min_std": Domain("float", low=0.0, open_low=True),
         "noise_floor": Domain("float", low=0.0),
+        "min_variance": Domain("float", low=0.0),
         "num_imputations": d.positive_int(),
         "lstm_size": d.positive_int(),
         "lstm_unroll": d.positive_int(),

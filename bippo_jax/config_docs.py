@@ -59,6 +59,10 @@ MEANINGS: dict[str, str] = {
         "diag(max(σᵢ², floor²)); 0 = the paper's Σε, under which σ = 0 observations are exact and "
         "the likelihood unbounded"
     ),
+    "min_variance": (
+        "floor on every eigenvalue of BI-PPO's predicted covariance (normalized units): f^Σ = GGᵀ + "
+        "min_variance · I; 0 = only G's diagonal floored (`min_std`), which bounds no eigenvalue"
+    ),
     "num_imputations": "K, imputations `bmi` draws per step (the action means are averaged)",
     "lstm_size": "LSTM units of `dr` and `adr`",
     "lstm_unroll": (
@@ -204,6 +208,7 @@ SECTIONS: dict[str, tuple[str, ...]] = {
         "kalman_update",
         "min_std",
         "noise_floor",
+        "min_variance",
         "num_imputations",
         "lstm_size",
         "lstm_unroll",

@@ -38,6 +38,7 @@ BUILT_IN = (
             "model_hidden_size",
             "min_std",
             "noise_floor",
+            "min_variance",
             "belief_features",
             "share_first_layer",
             "predict_covariance",

@@ -301,3 +301,18 @@ def test_bi_noise_floor_is_the_filters_least_observation_noise():
     exact = plain.step(params, carried, seen, jnp.zeros(D))[0]
     np.testing.assert_allclose(exact.mean[np.array([0, 1, 3])], [1.0, -1.0, 0.2], atol=1e-5)
     assert float(jnp.abs(got[0].mean - exact.mean).max()) > 1e-4  # the floor is felt
+
+
+def test_bi_min_variance_lifts_every_eigenvalue_of_the_predicted_covariance():
+    """``min_variance`` v: f^Σ = GGᵀ + v·I, so the prior's smallest eigenvalue is at least v
+    (G's diagonal floor alone bounds none); 0 leaves the prior as it was, bit for bit."""
+    lifted = make_agent(make_config({"method": "bi", "min_variance": 1e-4}), D, A)
+    plain = make_agent(make_config({"method": "bi"}), D, A)
+    params = plain.init(jax.random.PRNGKey(4))
+    carried = Belief(mean=jnp.array([0.3, -0.2, 0.1, 0.0]), cov=jnp.eye(D) * 0.1)
+    nothing = step_input(np.zeros(D), np.zeros(D), False)  # everything missing: b_t = b̃_t
+    prior = plain.step(params, carried, nothing, jnp.full((D,), 1e-4))[0]
+    prior_lifted = lifted.step(params, carried, nothing, jnp.full((D,), 1e-4))[0]
+    np.testing.assert_allclose(prior_lifted.cov, prior.cov + 1e-4 * np.eye(D), rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(prior_lifted.mean, prior.mean)
+    assert np.linalg.eigvalsh(np.asarray(prior_lifted.cov, np.float64))[0] >= 1e-4 * (1 - 1e-3)

@@ -74,6 +74,7 @@ class BeliefImputer:
     hidden: int = 64
     min_std: float = 1e-3
     noise_floor: float = 0.0  # Σε = diag(max(σᵢ², floor²)); see ``noise_cov``
+    min_variance: float = 0.0  # f^Σ = GGᵀ + min_variance·I; see ``transition_cov``
     belief_features: str = "diag"
     share_first_layer: bool = True
     predict_covariance: str = "model"  # "model" (the paper) or "linearized" (EKF), see the module doc
@@ -119,11 +120,11 @@ class BeliefImputer:
             if self.predict_covariance == "model":
                 # The paper: b̃_{t+1} = T(· | E[s_t], a_t); Σ_t is not propagated.
                 _, (next_mean, chol) = transition_fn(belief.mean)
-                return Belief(next_mean, precise_matmul(chol, chol.T))
+                return Belief(next_mean, self.transition_cov(chol))
             # An extended Kalman filter's predict: Σ̃ = J Σ Jᵀ + f^Σ, J = ∂f^μ/∂μ at μ_t.
             jacobian, (next_mean, chol) = jax.jacfwd(transition_fn, has_aux=True)(belief.mean)
             propagated = precise_matmul(precise_matmul(jacobian, belief.cov), jacobian.T)
-            return Belief(next_mean, symmetrize(propagated + precise_matmul(chol, chol.T)))
+            return Belief(next_mean, symmetrize(propagated + self.transition_cov(chol)))
 
         init_mean, init_chol = initial_module.apply(params["initial"])
         return predict, Belief(init_mean, precise_matmul(init_chol, init_chol.T))
@@ -137,6 +138,15 @@ class BeliefImputer:
             loss=-log_lik,
             fallback=fallback,
         )
+
+    def transition_cov(self, chol: jax.Array) -> jax.Array:
+        """f^Σ = G Gᵀ (+ min_variance · I). G's diagonal floor ``min_std`` bounds no eigenvalue of
+        G Gᵀ: with exact observations the model learned directions of variance ~10⁻⁸ beside ones
+        of ~10, which the update's jitter then hides (experiments/results/paper_layout_grid_idp/)."""
+        cov = precise_matmul(chol, chol.T)
+        if self.min_variance > 0:  # a static choice: without it, the same program as before
+            cov = cov + self.min_variance * jnp.eye(cov.shape[-1], dtype=cov.dtype)
+        return cov
 
     def noise_cov(self, noise_var: jax.Array) -> jax.Array:
         """Σε the filter assumes: diag(max(σᵢ², floor²)). With exact observations (σ = 0) and no
@@ -192,6 +202,7 @@ def from_config(config) -> BeliefImputer:
         hidden=config.model_hidden,
         min_std=config.min_std,
         noise_floor=config.noise_floor,
+        min_variance=config.min_variance,
         belief_features=config.belief_features,
         share_first_layer=config.share_first_layer,
         predict_covariance=config.predict_covariance,
