@@ -148,27 +148,36 @@ def parse_groups(text: str, obs_dim: int) -> dict[str, slice]:
     return groups
 
 
-def check_program(state_dir: str, groups_text: str, runs: Sequence[int] | None, envs: int, steps: int) -> dict:
+def load_bi_program(state_dir: str, tool: str = "the model check"):
+    """A BI program saved by ``experiments.sweep --state``, at its latest checkpoint: (its
+    identity, its protocol, its runs [(η, σ, seed)], its vmapped carry, the checkpoint's update).
+    Raises ValueError for another method's program (naming ``tool``)."""
     from bippo_jax import checkpoint
     from bippo_jax.config import make_config
     from bippo_jax.evaluate import make_protocol
     from experiments.sweep import grid_inputs
 
     saved = checkpoint.find(state_dir, "latest")
-    meta = checkpoint.read_meta(saved.path)["config"]
-    identity = meta["identity"]
+    if saved is None:
+        raise FileNotFoundError(f"no checkpoint under {state_dir!r} (a folder of experiments.sweep --state)")
+    identity = checkpoint.read_meta(saved.path)["config"]["identity"]
     config = make_config(identity["overrides"])
     if config.method != "bi":
-        raise ValueError(f"{state_dir} holds a {config.method!r} program; the model check needs method 'bi'")
+        raise ValueError(f"{state_dir} holds a {config.method!r} program; {tool} needs method 'bi'")
     protocol = make_protocol(config, identity["num_episodes"])
     settings = [tuple(s) for s in identity["settings"]]
     grid, (keys, etas, sigmas) = grid_inputs(config.seed, settings, identity["num_seeds"])
+    carry_shape = jax.eval_shape(jax.vmap(protocol.init), keys, etas, sigmas)
+    carry, _, _ = checkpoint.restore(saved.path, carry_shape)
+    return identity, protocol, grid, carry, saved.update
+
+
+def check_program(state_dir: str, groups_text: str, runs: Sequence[int] | None, envs: int, steps: int) -> dict:
+    identity, protocol, grid, carry, _ = load_bi_program(state_dir)
     runs = list(range(len(grid))) if runs is None else list(runs)
     if any(not 0 <= i < len(grid) for i in runs):
         raise ValueError(f"--runs {runs}: this program has runs 0..{len(grid) - 1}: {grid}")
     groups = parse_groups(groups_text, protocol.env.observation_size)
-    carry_shape = jax.eval_shape(jax.vmap(protocol.init), keys, etas, sigmas)
-    carry, _, _ = checkpoint.restore(saved.path, carry_shape)
 
     rows = []
     for i in runs:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections.abc import Sequence
 
@@ -26,10 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bippo_jax import checkpoint
-from bippo_jax.belief import Belief, update_jitter
-from bippo_jax.config import make_config
-from bippo_jax.train import make_agent
+from bippo_jax.belief import Belief, is_finite, update_jitter
+from bippo_jax.checkpoint import CheckpointError
+from experiments.model_check import load_bi_program
 
 
 def spectrum(covs: np.ndarray) -> dict[str, float]:
@@ -48,39 +46,19 @@ def spectrum(covs: np.ndarray) -> dict[str, float]:
     }
 
 
-def _restore_raw(state_path: str):
-    """A saved state as nested dicts of numpy arrays, on this machine's device."""
-    import orbax.checkpoint as ocp
-
-    checkpointer = ocp.PyTreeCheckpointer()
-    tree = checkpointer.metadata(state_path).item_metadata.tree
-    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    args = jax.tree.map(lambda _: ocp.ArrayRestoreArgs(sharding=sharding), tree)
-    return jax.tree.map(np.asarray, checkpointer.restore(state_path, restore_args=args))
-
-
 def program_spectra(program_dir: str) -> list[dict]:
-    """One row per run of the program saved in ``program_dir``: its (η, σ, seed) and ``spectrum``."""
-    found = checkpoint.find(program_dir)
-    if found is None:
-        raise SystemExit(f"no checkpoint under {program_dir!r} (a folder of experiments.sweep --state)")
-    identity = checkpoint.read_meta(found.path)["config"]["identity"]
-    if identity["overrides"].get("method") != "bi":
-        raise SystemExit(f"{program_dir!r} holds method={identity['overrides'].get('method')!r}; only bi has a belief")
-    saved = _restore_raw(os.path.join(found.path, "state"))["state"]
-    beliefs = saved["env"]["agent_state"]
-    dim, action_dim = beliefs["mean"].shape[-1], saved["params"]["actor_critic"]["params"]["log_std"].shape[-1]
-    agent = make_agent(make_config(identity["overrides"]), dim, action_dim)
-    runs = [(eta, sigma, seed) for eta, sigma in identity["settings"] for seed in range(identity["num_seeds"])]
+    """One row per run of the BI program saved in ``program_dir``: its (η, σ, seed) and ``spectrum``."""
+    _, protocol, grid, carry, update = load_bi_program(program_dir, "the conditioning check")
     rows = []
-    for index, (eta, sigma, seed) in enumerate(runs):
-        params = jax.tree.map(lambda x, i=index: jnp.asarray(x[i]), saved["params"])
-        mean, cov = (jnp.asarray(beliefs[k][index]) for k in ("mean", "cov"))
-        row = {"run": index, "eta": eta, "sigma": sigma, "seed": seed, "update": found.update}
-        if not (np.isfinite(np.asarray(mean)).all() and np.isfinite(np.asarray(cov)).all()):
+    for index, (eta, sigma, seed) in enumerate(grid):
+        state = jax.tree.map(lambda x, i=index: jnp.asarray(x[i]), carry.state)
+        beliefs = state.env.agent_state
+        row = {"run": index, "eta": eta, "sigma": sigma, "seed": seed, "update": update}
+        if not bool(is_finite(beliefs)):
             rows.append(row | {"finite": False})
             continue
-        rows.append(row | {"finite": True} | spectrum(predicted_covariances(agent, params, mean, cov)))
+        covs = predicted_covariances(protocol.agent, state.params, beliefs.mean, beliefs.cov)
+        rows.append(row | {"finite": True} | spectrum(covs))
     return rows
 
 
@@ -97,7 +75,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("program_dir", help="a BI program's folder of a sweep --state (holds checkpoints/)")
     parser.add_argument("--out", help="write the rows as JSON here")
     args = parser.parse_args(argv)
-    rows = program_spectra(args.program_dir)
+    try:
+        rows = program_spectra(args.program_dir)
+    except (ValueError, FileNotFoundError, CheckpointError) as error:
+        print(f"prior_conditioning: {error}", file=sys.stderr)
+        return 2
     print("run    η    σ  seed   min λ     max λ     condition  below jitter")
     for r in rows:
         if not r["finite"]:
