@@ -70,7 +70,8 @@ def load(out: str) -> tuple[dict, list[dict]]:
             continue
         with open(path) as f:
             data = json.load(f)
-        if {"rows", "curves", "task", "method"} <= data.keys():  # a program's result, not another tool's JSON
+        # a program's result, not another tool's JSON (prior_conditioning writes a list)
+        if isinstance(data, dict) and {"rows", "curves", "task", "method"} <= data.keys():
             programs.append(data)
     return summary, programs
 

@@ -285,6 +285,7 @@ def test_report_writes_tables_and_figures_from_program_results(tmp_path):
     for method in ("bi", "fa"):
         timing = dict(episode_s=0.5, model_s=0.1) if method == "bi" else {}  # fa: cut before its timing
         _write_program(tmp_path, "hopper", method, [r for r in rows if r["method"] == method], timing)
+    (tmp_path / "hopper_bi.prior_conditioning.json").write_text("[]")  # another tool's JSON: skipped
     report.write_all(str(tmp_path))
     for name in ("runs.csv", "claims.csv", "execution.csv", "fig2_hopper.png", "figB1_hopper.png", "report.md"):
         assert (tmp_path / name).stat().st_size > 0, name
