@@ -111,7 +111,7 @@ class Config:
     kalman_update: str = "whitened"
     min_std: float = 1e-3
     noise_floor: float = 0.0
-    min_variance: float = 0.0
+    min_variance: float = 1e-6  # = min_std²: without it exact (σ = 0) observations break the filter
     num_imputations: int = 5
     lstm_size: int = 64
     lstm_unroll: int = 1

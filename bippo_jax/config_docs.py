@@ -61,7 +61,8 @@ MEANINGS: dict[str, str] = {
     ),
     "min_variance": (
         "floor on every eigenvalue of BI-PPO's predicted covariance (normalized units): f^Σ = GGᵀ + "
-        "min_variance · I; 0 = only G's diagonal floored (`min_std`), which bounds no eigenvalue"
+        "min_variance · I. The default 10⁻⁶ (= `min_std`²) keeps clean (σ = 0) runs from learning a Σ̃ "
+        "float32 cannot condition on; 0 = only G's diagonal floored (`min_std`), which bounds no eigenvalue"
     ),
     "num_imputations": "K, imputations `bmi` draws per step (the action means are averaged)",
     "lstm_size": "LSTM units of `dr` and `adr`",

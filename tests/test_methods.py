@@ -307,7 +307,7 @@ def test_bi_min_variance_lifts_every_eigenvalue_of_the_predicted_covariance():
     """``min_variance`` v: f^Σ = GGᵀ + v·I, so the prior's smallest eigenvalue is at least v
     (G's diagonal floor alone bounds none); 0 leaves the prior as it was, bit for bit."""
     lifted = make_agent(make_config({"method": "bi", "min_variance": 1e-4}), D, A)
-    plain = make_agent(make_config({"method": "bi"}), D, A)
+    plain = make_agent(make_config({"method": "bi", "min_variance": 0.0}), D, A)
     params = plain.init(jax.random.PRNGKey(4))
     carried = Belief(mean=jnp.array([0.3, -0.2, 0.1, 0.0]), cov=jnp.eye(D) * 0.1)
     nothing = step_input(np.zeros(D), np.zeros(D), False)  # everything missing: b_t = b̃_t

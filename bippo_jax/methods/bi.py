@@ -74,7 +74,7 @@ class BeliefImputer:
     hidden: int = 64
     min_std: float = 1e-3
     noise_floor: float = 0.0  # Σε = diag(max(σᵢ², floor²)); see ``noise_cov``
-    min_variance: float = 0.0  # f^Σ = GGᵀ + min_variance·I; see ``transition_cov``
+    min_variance: float = 1e-6  # f^Σ = GGᵀ + min_variance·I; see ``transition_cov``
     belief_features: str = "diag"
     share_first_layer: bool = True
     predict_covariance: str = "model"  # "model" (the paper) or "linearized" (EKF), see the module doc
