@@ -313,6 +313,7 @@ def test_bi_min_variance_lifts_every_eigenvalue_of_the_predicted_covariance():
     nothing = step_input(np.zeros(D), np.zeros(D), False)  # everything missing: b_t = b̃_t
     prior = plain.step(params, carried, nothing, jnp.full((D,), 1e-4))[0]
     prior_lifted = lifted.step(params, carried, nothing, jnp.full((D,), 1e-4))[0]
-    np.testing.assert_allclose(prior_lifted.cov, prior.cov + 1e-4 * np.eye(D), rtol=0, atol=1e-9)
+    # the floor enters the product ([G, √v·I][G, √v·I]ᵀ), so the sum is rounded once: float32 ulps
+    np.testing.assert_allclose(prior_lifted.cov, prior.cov + 1e-4 * np.eye(D), rtol=2e-7, atol=1e-9)
     np.testing.assert_array_equal(prior_lifted.mean, prior.mean)
     assert np.linalg.eigvalsh(np.asarray(prior_lifted.cov, np.float64))[0] >= 1e-4 * (1 - 1e-3)

@@ -143,10 +143,12 @@ class BeliefImputer:
         """f^Σ = G Gᵀ (+ min_variance · I). G's diagonal floor ``min_std`` bounds no eigenvalue of
         G Gᵀ: with exact observations the model learned directions of variance ~10⁻⁸ beside ones
         of ~10, which the update's jitter then hides (experiments/results/paper_layout_grid_idp/)."""
-        cov = precise_matmul(chol, chol.T)
         if self.min_variance > 0:  # a static choice: without it, the same program as before
-            cov = cov + self.min_variance * jnp.eye(cov.shape[-1], dtype=cov.dtype)
-        return cov
+            # [G, √v·I][G, √v·I]ᵀ = GGᵀ + v·I as one product: an add after the product is fused
+            # into it by XLA in some programs and not in others, which broke bit-exact resume.
+            floor = jnp.sqrt(jnp.asarray(self.min_variance, chol.dtype)) * jnp.eye(chol.shape[-1], dtype=chol.dtype)
+            chol = jnp.concatenate([chol, floor], axis=-1)
+        return precise_matmul(chol, chol.T)
 
     def noise_cov(self, noise_var: jax.Array) -> jax.Array:
         """Σε the filter assumes: diag(max(σᵢ², floor²)). With exact observations (σ = 0) and no
