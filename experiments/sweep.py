@@ -606,6 +606,7 @@ def main(argv: list[str] | None = None) -> None:
     scratch = tempfile.mkdtemp(prefix="sweep-")
     if args.exclusive_timing:
         workers.mark_training([s["name"] for s in pending], scratch)
+    pin_commit()
     started = time.perf_counter()
     commands = {
         s["name"]: ["experiments.sweep", "--out", args.out, "--worker", s["name"], "--spec", json.dumps(s)]
@@ -721,6 +722,17 @@ def command_flags(args: argparse.Namespace) -> str:
         else:
             words.append(f"{flag} {value}")
     return " ".join(words)
+
+
+def pin_commit() -> None:
+    """Name the commit checked out now as the run's (``GIT_COMMIT``, which the summary and the
+    workers read): a grid runs for hours, and HEAD read at its end may be a later commit than
+    the tree its workers imported."""
+    from benchmarks.report import git_commit
+
+    commit = git_commit()
+    if commit:
+        os.environ["GIT_COMMIT"] = commit
 
 
 def write_summary(args: argparse.Namespace, specs: list[dict], status: dict, wall_s: float) -> None:

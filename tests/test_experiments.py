@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import re
 
 import numpy as np
@@ -659,3 +660,17 @@ def test_prior_conditioning_spectrum_finds_directions_below_the_update_jitter():
     np.testing.assert_allclose(rows[1]["max_eig"], 1e2, rtol=1e-12)
     assert rows[1]["below_jitter"] == 1.0  # 1e-8 < 10 · 1.19e-7 · (101 / 3)
     assert spectrum(covs)["below_jitter"] == 0.5
+
+
+def test_the_sweep_names_the_commit_checked_out_when_it_starts(monkeypatch):
+    """A commit made while a grid trains does not become the grid's in its summary."""
+    from benchmarks import report
+    from experiments import sweep
+
+    monkeypatch.setenv("GIT_COMMIT", "")  # records the variable's state, restored after the test
+    monkeypatch.delenv("GIT_COMMIT")
+    heads = iter(["aaa111", "bbb222"])
+    monkeypatch.setattr(report, "_git", lambda *args: next(heads))
+    sweep.pin_commit()  # HEAD at the start: aaa111
+    assert report.git_commit() == "aaa111"  # a later HEAD (bbb222) is not read
+    assert os.environ["GIT_COMMIT"] == "aaa111"
