@@ -4,7 +4,7 @@
         results/matmul_precision_h200_hopper/hopper_ppo.json --label cpu --label gpu_highest
 
 Each argument is a program's result (``<task>_<method>.json``, as ``experiments.sweep``
-writes it) or a sweep folder holding exactly one program of ``--task``/``--method``; several
+writes it, or gzipped as results folders keep it) or a sweep folder holding exactly one program of ``--task``/``--method``; several
 joined by ``+`` pool their seeds into one sample (seeds 0–4 and, from ``--set seed=5``, 5–9;
 a seed in two of them is refused). A program gives one value per seed (``--key``, default ``best_eval_reward``):
 
@@ -58,8 +58,7 @@ def load_program(path: str, task: str | None = None, method: str | None = None) 
                 f"(programs there: {names}); name one"
             )
         return found[0]
-    with open(path) as f:
-        program = json.load(f)
+    program = report.read_json(path)  # <task>_<method>.json or .json.gz
     if "rows" not in program:
         raise SystemExit(f"compare: {path} is not a program's result (no 'rows'): a sweep's <task>_<method>.json")
     return program

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import csv
 import glob
+import gzip
 import json
 import math
 import os
@@ -58,18 +59,26 @@ PAPER_ORDER = (
 PAPER_TABLE1 = os.path.join(os.path.dirname(__file__), "paper_table1.csv")
 
 
+def read_json(path: str):
+    """A JSON file, gzipped or not: results folders keep a program's large JSON as
+    ``<task>_<method>.json.gz`` (17x smaller), as ``gzip -9`` leaves it."""
+    with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
+        return json.load(f)
+
+
 def load(out: str) -> tuple[dict, list[dict]]:
-    """(summary.json or {}, every program's result) from a sweep folder."""
+    """(summary.json or {}, every program's result) from a sweep folder, its results as
+    ``<name>.json`` or ``<name>.json.gz`` (the plain file when both are there)."""
     summary = {}
     if os.path.exists(os.path.join(out, "summary.json")):
-        with open(os.path.join(out, "summary.json")) as f:
-            summary = json.load(f)
+        summary = read_json(os.path.join(out, "summary.json"))
+    paths = {p[: -len(".gz")]: p for p in glob.glob(os.path.join(out, "*.json.gz"))}
+    paths |= {p: p for p in glob.glob(os.path.join(out, "*.json"))}
     programs = []
-    for path in sorted(glob.glob(os.path.join(out, "*.json"))):
-        if os.path.basename(path) == "summary.json":
+    for name, path in sorted(paths.items()):
+        if os.path.basename(name) == "summary.json":
             continue
-        with open(path) as f:
-            data = json.load(f)
+        data = read_json(path)
         # a program's result, not another tool's JSON (prior_conditioning writes a list)
         if isinstance(data, dict) and {"rows", "curves", "task", "method"} <= data.keys():
             programs.append(data)

@@ -279,6 +279,25 @@ def _write_program(folder, task: str, method: str, rows: list[dict], timing: dic
     (folder / f"{task}_{method}.json").write_text(json.dumps(program))
 
 
+def test_report_loads_gzipped_programs_once(tmp_path):
+    """Results folders keep programs as <name>.json.gz; a folder holding both forms of one
+    program (a sweep's fresh output beside its gzip) counts it once, from the plain file."""
+    import gzip
+
+    from experiments import compare, report
+
+    rows = [_row("hopper", m, 0.3, 1.0, 0, r) for m, r in (("bi", 30.0), ("fa", 20.0))]
+    for method in ("bi", "fa"):
+        _write_program(tmp_path, "hopper", method, [r for r in rows if r["method"] == method])
+    plain = (tmp_path / "hopper_bi.json").read_text()
+    with gzip.open(tmp_path / "hopper_bi.json.gz", "wt") as f:
+        f.write(plain.replace("30.0", "31.0"))  # a different gzipped copy: the plain one wins
+    assert [p["rows"][0]["reward_mean"] for p in report.load(str(tmp_path))[1]] == [30.0, 20.0]
+    (tmp_path / "hopper_bi.json").unlink()
+    assert [p["method"] for p in report.load(str(tmp_path))[1]] == ["bi", "fa"]
+    assert compare.load_program(str(tmp_path / "hopper_bi.json.gz"))["rows"][0]["reward_mean"] == 31.0
+
+
 def test_report_writes_tables_and_figures_from_program_results(tmp_path):
     from experiments import report
 
