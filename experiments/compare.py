@@ -4,9 +4,10 @@
         results/matmul_precision_h200_hopper/hopper_ppo.json --label cpu --label gpu_highest
 
 Each argument is a program's result (``<task>_<method>.json``, as ``experiments.sweep``
-writes it, or gzipped as results folders keep it) or a sweep folder holding exactly one program of ``--task``/``--method``; several
-joined by ``+`` pool their seeds into one sample (seeds 0–4 and, from ``--set seed=5``, 5–9;
-a seed in two of them is refused). A program gives one value per seed (``--key``, default ``best_eval_reward``):
+writes it, or gzipped as results folders keep it) or a sweep folder holding exactly one
+program of ``--task``/``--method``; several joined by ``+`` pool their seeds into one sample
+(seeds 0–4 and, from ``--set seed=5``, 5–9; a seed in two of them is refused). A program gives
+one value per seed (``--key``, default ``best_eval_reward``):
 
 - ``--setting clean`` (the default): the run of η = 0, σ = 0;
 - ``--setting corrupted``: the seed's mean over the settings with η > 0 (the grid's claims);

@@ -62,7 +62,7 @@ PAPER_TABLE1 = os.path.join(os.path.dirname(__file__), "paper_table1.csv")
 def read_json(path: str):
     """A JSON file, gzipped or not: results folders keep a program's large JSON as
     ``<task>_<method>.json.gz`` (17x smaller), as ``gzip -9`` leaves it."""
-    with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
+    with gzip.open(path, "rt") if path.endswith(".gz") else open(path) as f:
         return json.load(f)
 
 
