@@ -6,13 +6,15 @@
 #   GIT_COMMIT=$(git rev-parse --short HEAD) TASK=hopper METHODS=bi,ei,ppo bash experiments/gpu_call.sh
 # Needs brax, mujoco-mjx and distrax as wheels in .whl (benchmarks/README.md, "On the GPU"); writes into OUT_DIR (default /tmp/out).
 # To carry paused programs to another machine: STATE_OUT=1 (the default; STATE_OUT=0 skips it)
-# writes SWEEP_STATE into OUT_DIR after the job as <its folder's name>.tgz.part*, <= 15 MB each
+# writes SWEEP_STATE into OUT_DIR after the job as <its folder's name>.tgz.part*, <= 15 MB each, and a manifest .tgz.sha256
 # (sweep_state.tgz.part* by default; few files, as few come back). A machine can be taken back
 # between calls, and what its /tmp held is then lost, so every job brings its state out. A call
 # carries at most 64 MiB, so split it by program before carrying it (one archive each:
-# tar czf hopper_bi.tgz sweep_state/hopper_bi); STATE_IN=DIR unpacks, before the job,
-# every DIR/*.tgz and every DIR/*.tgz.part* group (joined in name order) into /tmp, keeping
-# files already there (tar --skip-old-files), so a state newer than the carried one stays.
+# tar czf hopper_bi.tgz sweep_state/hopper_bi), or carry its parts over several calls:
+# STATE_IN=DIR gathers DIR's parts into /tmp/.state_in and unpacks, before the job, every group
+# whose parts are all there and match their manifest (.tgz.sha256) into /tmp, keeping files
+# already there (tar --skip-old-files), so a state newer than the carried one stays
+# (experiments/state_carry.sh; a call carrying only some parts reports "waiting for").
 # PREPARE_ONLY=1 installs the wheels, unpacks STATE_IN and starts MPS, then stops: a machine then
 # holds more carried state than one call can carry beside the wheels, and jobs started side by
 # side after it (each with its NAME and SWEEP_STATE) do not race to install.
@@ -47,10 +49,8 @@ SWEEP_STATE=${SWEEP_STATE:-/tmp/sweep_state}  # another folder keeps a side expe
 # SWEEP_ARGS: more arguments for experiments.sweep, after the script's (a later --etas, --sigmas
 # replaces the grid's), e.g. the mismatch runs:
 #   SWEEP_ARGS="--etas 0.3 --sigmas 1 --no-clean --mechanism mcar --test burst:0.3:1,5,20,100 --test dead:0.1,0.3"
-if [ -n "${STATE_IN:-}" ]; then
-  for archive in $(ls "$STATE_IN" | sed -n 's/\(\.tgz\)\(\.part.*\)\{0,1\}$/\1/p' | sort -u); do
-    cat "$STATE_IN/$archive"* | tar xzf - -C /tmp --skip-old-files && echo "unpacked $archive" || exit 1
-  done
+if [ -n "${STATE_IN:-}" ]; then  # parts accumulate in /tmp/.state_in over calls (experiments/state_carry.sh)
+  bash experiments/state_carry.sh unpack "$STATE_IN" /tmp || exit 1
 fi
 if [ "${MPS:-1}" = 1 ]; then
   if pgrep -f nvidia-cuda-mps-control > /dev/null; then echo "MPS: running"
@@ -88,7 +88,6 @@ du -sh "$SWEEP_STATE" | tee -a "$OUT_DIR/timeline.txt"
 grep -h -E "^\[|compile" /tmp/sweep_$NAME/*.log | grep -v WARNING | tail -n 40
 tail -n 15 "$LOG"
 if [ "${STATE_OUT:-1}" = 1 ] && [ -d "$SWEEP_STATE" ]; then  # no state yet: no chunk ended
-  STATE_NAME=$(basename "$SWEEP_STATE")  # sweep_state unless SWEEP_STATE names another: two jobs side by side keep apart
-  (cd "$(dirname "$SWEEP_STATE")" && tar czf - "$STATE_NAME" | split -b 15000000 - "$OUT_DIR/$STATE_NAME.tgz.part")
-  ls -la "$OUT_DIR/$STATE_NAME".tgz.part*
+  # <its folder's name>.tgz.part* and .tgz.sha256: two jobs side by side keep apart
+  bash experiments/state_carry.sh pack "$SWEEP_STATE" "$OUT_DIR" && ls -la "$OUT_DIR/$(basename "$SWEEP_STATE")".tgz.*
 fi

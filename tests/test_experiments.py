@@ -693,3 +693,51 @@ def test_the_sweep_names_the_commit_checked_out_when_it_starts(monkeypatch):
     sweep.pin_commit()  # HEAD at the start: aaa111
     assert report.git_commit() == "aaa111"  # a later HEAD (bbb222) is not read
     assert os.environ["GIT_COMMIT"] == "aaa111"
+
+
+def test_state_carry_unpacks_a_state_once_all_its_parts_came_over_several_calls(tmp_path):
+    """experiments/state_carry.sh: a state packed into parts and carried in two calls is
+    unpacked only when the second brings the rest, checked against its manifest; a file newer
+    than the carried one stays; a part that does not match its checksum stops the unpacking."""
+    import shutil
+    import subprocess
+
+    script = os.path.join(os.path.dirname(__file__), "..", "experiments", "state_carry.sh")
+
+    def carry(*args):
+        return subprocess.run(["bash", script, *map(str, args)], capture_output=True, text=True)
+
+    state = tmp_path / "device_a" / "state_ip"
+    (state / "ip_dr").mkdir(parents=True)
+    (state / "ip_dr" / "big.bin").write_bytes(np.random.default_rng(0).bytes(5000))
+    (state / "ip_dr" / "meta.json").write_text('{"update": 366}')
+    packed = tmp_path / "out"
+    assert carry("pack", state, packed, 1500).returncode == 0
+    parts = sorted(p.name for p in packed.glob("state_ip.tgz.part*"))
+    assert len(parts) >= 3 and (packed / "state_ip.tgz.sha256").exists()
+    first, second = tmp_path / "call1", tmp_path / "call2"
+    first.mkdir(), second.mkdir()
+    for i, name in enumerate(parts):
+        shutil.copy(packed / name, (first if i < 2 else second) / name)
+    shutil.copy(packed / "state_ip.tgz.sha256", first)
+    root = tmp_path / "device_b"
+    (root / "state_ip" / "ip_dr").mkdir(parents=True)
+    (root / "state_ip" / "ip_dr" / "meta.json").write_text('{"update": 427}')  # newer than the carried state
+
+    waiting = carry("unpack", first, root)
+    assert waiting.returncode == 0 and f"waiting for state_ip.tgz: 2 of {len(parts)} parts" in waiting.stdout
+    assert not (root / "state_ip" / "ip_dr" / "big.bin").exists()
+    done = carry("unpack", second, root)
+    assert done.returncode == 0 and "unpacked state_ip.tgz" in done.stdout, done.stderr
+    assert (root / "state_ip" / "ip_dr" / "big.bin").read_bytes() == (state / "ip_dr" / "big.bin").read_bytes()
+    assert (root / "state_ip" / "ip_dr" / "meta.json").read_text() == '{"update": 427}'
+    assert "already unpacked state_ip.tgz" in carry("unpack", second, root).stdout
+
+    other = tmp_path / "device_c"
+    other.mkdir()
+    bad = tmp_path / "bad"
+    shutil.copytree(packed, bad)
+    (bad / parts[1]).write_bytes(b"not the part")
+    broken = carry("unpack", bad, other)
+    assert broken.returncode == 2 and "does not match its checksum" in broken.stderr
+    assert not (other / "state_ip").exists()
