@@ -9,8 +9,8 @@
 # so the parts of one state may come in several calls (a call carrying half of them, the next
 # the rest beside the wheels). A group whose manifest lists parts not all there yet waits
 # (reported); once all are there and every checksum matches, it is unpacked into ROOT, keeping
-# files already there (tar --skip-old-files: a state newer than the carried one stays), once.
-# A group without a manifest (archives packed before manifests) is unpacked as it comes.
+# files already there (tar --skip-old-files: a state newer than the carried one stays), once per
+# manifest. A group without a manifest (archives packed before manifests) is unpacked as it comes.
 set -u
 die() { echo "state_carry: $*" >&2; exit 2; }
 case "${1:-}" in
@@ -31,8 +31,9 @@ case "${1:-}" in
     mkdir -p "$staging" || exit 1
     cp -f "$in"/*.tgz "$in"/*.tgz.part* "$in"/*.tgz.sha256 "$staging"/ 2>/dev/null
     for archive in $(ls "$staging" | sed -n 's/\(\.tgz\)\(\.part.*\|\.sha256\)\{0,1\}$/\1/p' | sort -u); do
-      [ -f "$staging/$archive.unpacked" ] && { echo "already unpacked $archive"; continue; }
       if [ -f "$staging/$archive.sha256" ]; then
+        # the marker holds the manifest it unpacked: a later state of the same name unpacks too
+        cmp -s "$staging/$archive.sha256" "$staging/$archive.unpacked" && { echo "already unpacked $archive"; continue; }
         listed=$(wc -l < "$staging/$archive.sha256")
         present=$(awk '{print $2}' "$staging/$archive.sha256" | while read -r part; do
           [ -f "$staging/$part" ] && echo "$part"; done | wc -l)
@@ -40,10 +41,10 @@ case "${1:-}" in
         (cd "$staging" && sha256sum --quiet -c "$archive.sha256") || die "unpack: $archive: a part does not match its checksum"
         parts=$(awk '{print $2}' "$staging/$archive.sha256")
       else
-        parts=$(cd "$staging" && ls "$archive"*  | grep -v '\.sha256$\|\.unpacked$')
+        parts=$(cd "$staging" && ls "$archive"*)  # no manifest: unpacked as it comes, every call
       fi
       (cd "$staging" && cat $parts) | tar xzf - -C "$root" --skip-old-files || die "unpack: $archive did not unpack"
-      touch "$staging/$archive.unpacked"
+      [ -f "$staging/$archive.sha256" ] && cp "$staging/$archive.sha256" "$staging/$archive.unpacked"
       echo "unpacked $archive"
     done
     ;;
