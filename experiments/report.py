@@ -16,7 +16,8 @@ Writes into DIR:
   episode_<task>.png  one BI-PPO episode: true state, observations (missing steps marked),
                   belief mean ± 2σ, for the three dimensions that vary most
   table1.md       clean observations: maximum reward within the run's steps and steps to the
-                  paper's threshold, for bi, ei, ppo, next to the paper's Table 1
+                  paper's threshold, for bi, ei, ppo and ACKTR (``ppo`` with ``optimizer=kfac``),
+                  next to the paper's Table 1 (over several folders: ``experiments.table1``)
   claims.csv      the paper's pairwise claims per task (task, claim, metric, difference,
                   ci_low, ci_high, verdict, rank_p): ``report.orderings``
   tests.csv, mismatch_claims.csv, mismatch_<task>.png  with ``sweep --test``: the best
@@ -43,7 +44,9 @@ import numpy as np
 from experiments import mismatch, stats
 
 FIGURE_METHODS = ("fa", "bmi", "ei", "dr", "adr", "bi")
-TABLE_METHODS = ("bi", "ei", "ppo")
+TABLE_METHODS = ("bi", "ei", "ppo", "acktr")
+# Each Table 1 column's prefix in paper_table1.csv
+PAPER_COLUMNS = {"bi": "bi_ppo", "ei": "ei_ppo", "ppo": "ppo", "acktr": "acktr"}
 # The paper's orderings under corruption (§Experiments, "Episode Rewards"), as pairs (a, b)
 # meaning "a above b": BI-PPO above every other method; DR/ADR above EI; BMI above FA.
 PAPER_ORDER = (
@@ -57,6 +60,21 @@ PAPER_ORDER = (
     ("bmi", "fa"),
 )
 PAPER_TABLE1 = os.path.join(os.path.dirname(__file__), "paper_table1.csv")
+
+
+def table1_method(program: dict) -> str:
+    """The Table 1 column a program fills: its method, but ``acktr`` for the PPO trainer
+    with the K-FAC optimizer (``optimizer=kfac``: ACKTR's update, run by the sweep as
+    ``ppo``)."""
+    if program["method"] == "ppo" and program.get("config", {}).get("optimizer") == "kfac":
+        return "acktr"
+    return program["method"]
+
+
+def table1_points(programs: list[dict], key: str) -> list[dict]:
+    """Every program's ``key`` points (``"curves"``, ``"train_curves"``), each under its
+    Table 1 column's name (``table1_method``)."""
+    return [dict(c, method=table1_method(p)) for p in programs for c in p.get(key, [])]
 
 
 def read_json(path: str):
@@ -168,7 +186,7 @@ def clean_curve_figure(curves: list[dict], task: str, path: str) -> bool:
     for method in methods:
         steps, values = _by_step(_clean(curves, task, method), "eval_reward")
         mean, std = np.asarray([np.mean(v) for v in values]), np.asarray([np.std(v) for v in values])
-        label = f"{method.upper()}-PPO" if method != "ppo" else "PPO (oracle)"
+        label = {"ppo": "PPO (oracle)", "acktr": "ACKTR"}.get(method, f"{method.upper()}-PPO")
         ax.plot(steps, mean, label=f"{label}, {len(values[0])} seeds")
         ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
     paper = read_paper_table().get(task)
@@ -274,7 +292,7 @@ def table1(rows: list[dict], curves: list[dict], train_curves: list[dict] = ()) 
                 _first_step_over(train, "train_return", threshold) if train else math.nan
             )
             entry["steps_to_threshold"] = _first_step_over(points, "eval_reward", threshold)
-            key = {"bi": "bi_ppo", "ei": "ei_ppo", "ppo": "ppo"}[method]
+            key = PAPER_COLUMNS[method]
             if task in paper:
                 entry["paper_max_reward"] = float(paper[task][f"{key}_max_reward"])
                 entry["paper_ksteps_to_threshold"] = float(paper[task][f"{key}_ksteps_to_threshold"])
@@ -367,6 +385,7 @@ def write_all(out: str) -> None:
     write_csv(os.path.join(out, "train_curves.csv"), train_curves)
     write_csv(os.path.join(out, "execution.csv"), execution)
     figures = []
+    table1_curves = table1_points(programs, "curves")  # ACKTR's programs under its own name
     sampled = [r for r in rows if "sampled_imputation_mse_mean" in r]  # programs run with --sampled-episodes
     for task in sorted({r["task"] for r in rows}):
         if bar_figure(rows, task, "reward_mean", "reward_std", "episode reward", os.path.join(out, f"fig2_{task}.png")):
@@ -380,7 +399,7 @@ def write_all(out: str) -> None:
             sampled, task, "sampled_imputation_mse_mean", "sampled_imputation_mse_std", label, mse
         ):
             figures.append(f"figB1_sampled_{task}.png")
-        if clean_curve_figure(curves, task, os.path.join(out, f"clean_{task}.png")):
+        if clean_curve_figure(table1_curves, task, os.path.join(out, f"clean_{task}.png")):
             figures.append(f"clean_{task}.png")
         bi = next((p for p in programs if p["task"] == task and p["method"] == "bi"), None)
         npz = os.path.join(out, f"{task}_bi_episode.npz")
@@ -394,7 +413,7 @@ def write_all(out: str) -> None:
         out, [t for p in programs for t in mismatch.program_tests(p)], write_csv
     )
     figures += mismatch_figures
-    table = table1(rows, curves, train_curves)
+    table = table1(rows, table1_curves, table1_points(programs, "train_curves"))
     order = orderings(rows)
     claim_columns = ("task", "claim", "metric", "difference", "ci_low", "ci_high", "verdict", "rank_p")
     write_csv(os.path.join(out, "claims.csv"), [{k: o[k] for k in claim_columns} for o in order])
@@ -402,12 +421,12 @@ def write_all(out: str) -> None:
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     with open(os.path.join(out, "table1.md"), "w") as f:
-        f.write("\n".join(_table1_lines(table)) + "\n")
+        f.write("\n".join(table1_lines(table)) + "\n")
     with open(os.path.join(out, "table.txt"), "w") as f:
         f.write("\n".join(_short_table(summary, programs, rows)) + "\n")
 
 
-def _table1_lines(table: list[dict]) -> list[str]:
+def table1_lines(table: list[dict]) -> list[str]:
     lines = [
         "| task | method | seeds | max reward | paper | steps to threshold | paper | threshold "
         "| median best [95% CI] | median ≥ threshold | steps to threshold, training return |",
@@ -496,7 +515,7 @@ def _report_lines(summary, programs, rows, table, order, execution, figures) -> 
         ]
     else:
         lines.append("(not enough methods ran to check any)")
-    lines += ["", "## Table 1 (clean observations: η = 0, σ = 0)", "", *_table1_lines(table), ""]
+    lines += ["", "## Table 1 (clean observations: η = 0, σ = 0)", "", *table1_lines(table), ""]
     lines += [
         "## Execution time per episode (one env, best parameters)",
         "",

@@ -97,7 +97,7 @@ TASKS = (
     "inverted_pendulum",
 )  # the paper's eight
 FIGURE_METHODS = ("fa", "bmi", "ei", "dr", "adr", "bi")  # Fig. 2's methods, in its order
-TABLE_METHODS = ("bi", "ei", "ppo")  # Table 1's (ACKTR is not implemented)
+TABLE_METHODS = ("bi", "ei", "ppo")  # the methods with a clean run (ACKTR runs as ppo, optimizer=kfac)
 CLEAN = (0.0, 0.0)  # η, σ of "complete and clean observations"
 # Every this many updates a run's training episode return goes into ``train_curves``: the
 # curve Baselines' logs give (Table 1's steps to the threshold at 16k-step resolution, not

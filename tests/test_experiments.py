@@ -650,6 +650,50 @@ def test_claims_pool_a_tasks_programs_over_folders_and_count_verdicts_per_claim(
         claims.main([str(first), str(first / "hopper_bi.json")])
 
 
+def test_table1_pools_columns_over_folders_names_acktr_and_refuses_a_column_twice(tmp_path):
+    """``experiments.table1``: a task's clean BI run from one folder and its oracle and ACKTR
+    (``ppo`` with ``optimizer=kfac``) from another fill three columns, each with the paper's
+    own numbers (ACKTR's, not PPO's), and ``report.table1``'s statistics on that program alone;
+    FA (no clean run) is left out; a (task, column) given twice is refused."""
+    import gzip
+
+    from experiments import report, table1
+
+    def clean_program(folder, method, best, name=None, optimizer="adam"):
+        rows = [_row("hopper", method, 0.0, 0.0, s, b) for s, b in enumerate(best)]
+        name = name or f"hopper_{method}"
+        curves = [
+            dict(task="hopper", method=method, eta=0.0, sigma=0.0, seed=s, env_steps=step, eval_reward=b * frac)
+            for s, b in enumerate(best)
+            for step, frac in ((100, 0.5), (200, 1.0))
+        ]
+        program = dict(task="hopper", method=method, config={"optimizer": optimizer}, rows=rows, curves=curves)
+        (folder / f"{name}.json.gz").write_bytes(gzip.compress(json.dumps(program).encode()))
+
+    grid, oracle = tmp_path / "grid", tmp_path / "oracle"
+    grid.mkdir()
+    oracle.mkdir()
+    clean_program(grid, "bi", (3000.0, 3500.0, 1000.0))
+    fa_rows = [_row("hopper", "fa", 0.3, 1.0, s, 500.0) for s in range(3)]
+    _write_program(grid, "hopper", "fa", fa_rows)
+    clean_program(oracle, "ppo", (3200.0, 3300.0, 3100.0))
+    clean_program(oracle, "ppo", (1800.0, 2200.0, 2600.0), name="hopper_acktr_run", optimizer="kfac")
+    entries = table1.main([str(grid), str(oracle), "--out", str(tmp_path / "out")])
+    by_column = {e["method"]: e for e in entries}
+    assert [e["method"] for e in entries] == ["bi", "ppo", "acktr"]
+    assert by_column["acktr"]["paper_max_reward"] == 3309 and by_column["ppo"]["paper_max_reward"] == 3622
+    assert by_column["acktr"]["median_best"] == pytest.approx(2200.0)
+    assert by_column["acktr"]["max_reward"] == pytest.approx(2200.0)  # the seed-mean curve's maximum
+    assert by_column["bi"]["median_best"] == pytest.approx(3000.0) and by_column["bi"]["from"] == str(grid)
+    text = (tmp_path / "out" / "table1.md").read_text()
+    assert "| hopper | acktr | 3 |" in text and f"- hopper, acktr: `{oracle}`" in text
+    with open(tmp_path / "out" / "table1.csv") as f:
+        assert [r["method"] for r in csv.DictReader(f)] == ["bi", "ppo", "acktr"]
+    assert report.table1_method(dict(method="ppo", config={"optimizer": "kfac"})) == "acktr"
+    with pytest.raises(SystemExit, match="task=hopper column=bi is in both"):
+        table1.main([str(grid), str(grid / "hopper_bi.json.gz"), "--out", str(tmp_path / "again")])
+
+
 def test_a_grid_chunk_line_names_the_runs_that_skipped_a_step():
     from experiments.resumable import _skipped_note
 
