@@ -45,7 +45,7 @@ def load_programs(paths: list[str]) -> dict[tuple[str, str], tuple[dict, str]]:
     oracle ``ppo`` is left out (no claim names it)."""
     found: dict[tuple[str, str], tuple[dict, str]] = {}
     for path in paths:
-        if not os.path.exists(path):
+        if not os.path.exists(report.stored_path(path)):
             raise SystemExit(f"claims: {path!r} does not exist: give sweep folders or program JSONs")
         programs = report.load(path)[1] if os.path.isdir(path) else [load_program(path)]
         for program in programs:

@@ -6,8 +6,9 @@ Writes into DIR:
   runs.csv        one row per run (task, method, η, σ, seed, best evaluation reward and its
                   step, the best parameters' 10-episode reward mean ± std, imputation MSE,
                   belief NLL (mean and median over steps) and ±2σ coverage, steps/s)
-  curves.csv      every evaluation during training (task, method, η, σ, seed, env_steps, reward)
-  train_curves.csv  the training episode return every ``sweep.TRAIN_CURVE_EVERY`` updates
+  curves.csv.gz   every evaluation during training (task, method, η, σ, seed, env_steps, reward)
+  train_curves.csv.gz  the training episode return every ``sweep.TRAIN_CURVE_EVERY`` updates
+                  (both gzipped CSVs: ``pandas.read_csv`` and ``zcat`` read them as they are)
   execution.csv   seconds per episode, one env: agent + env, and the agent alone
   fig2_<task>.png   episode reward per setting and method (the paper's Fig. 2)
   figB1_<task>.png  imputation MSE per setting and method (the paper's Fig. B1)
@@ -34,6 +35,7 @@ from __future__ import annotations
 import csv
 import glob
 import gzip
+import io
 import json
 import math
 import os
@@ -77,9 +79,19 @@ def table1_points(programs: list[dict], key: str) -> list[dict]:
     return [dict(c, method=table1_method(p)) for p in programs for c in p.get(key, [])]
 
 
+def stored_path(path: str) -> str:
+    """``path``, or ``path + ".gz"`` where only the gzipped file is there: results folders
+    keep large files gzipped, and a command naming ``hopper_ppo.json`` reads
+    ``hopper_ppo.json.gz``."""
+    if not os.path.exists(path) and os.path.exists(path + ".gz"):
+        return path + ".gz"
+    return path
+
+
 def read_json(path: str):
     """A JSON file, gzipped or not: results folders keep a program's large JSON as
-    ``<task>_<method>.json.gz`` (17x smaller), as ``gzip -9`` leaves it."""
+    ``<task>_<method>.json.gz`` (17x smaller), as ``gzip -9`` leaves it (``stored_path``)."""
+    path = stored_path(path)
     with gzip.open(path, "rt") if path.endswith(".gz") else open(path) as f:
         return json.load(f)
 
@@ -104,11 +116,22 @@ def load(out: str) -> tuple[dict, list[dict]]:
 
 
 def write_csv(path: str, rows: list[dict]) -> None:
+    """``rows`` as a CSV, gzipped where ``path`` ends in ``.gz`` (``gzip -n``'s stream: no
+    name or time in it, so a redrawn file is byte-equal when its rows are)."""
     if not rows:
         return
     # Every key of every row, in first-seen order: programs written by different versions
     # of the sweep (a column added since) share one CSV, their missing cells left empty.
     fields = list(dict.fromkeys(key for row in rows for key in row))
+    if path.endswith(".gz"):
+        text = io.StringIO(newline="")
+        writer = csv.DictWriter(text, fieldnames=fields, restval="")
+        writer.writeheader()
+        writer.writerows(rows)
+        # one write of the whole text: the deflate stream depends on how it is fed
+        with open(path, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", filename="", mtime=0) as packed:
+            packed.write(text.getvalue().encode("utf-8"))
+        return
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=fields, restval="")
         writer.writeheader()
@@ -381,8 +404,13 @@ def write_all(out: str) -> None:
     train_curves = [c for p in programs for c in p.get("train_curves", [])]  # since 2026-12-23
     execution = [p["execution"] | {"device": summary.get("device", "")} for p in programs]
     write_csv(os.path.join(out, "runs.csv"), rows)
-    write_csv(os.path.join(out, "curves.csv"), curves)
-    write_csv(os.path.join(out, "train_curves.csv"), train_curves)
+    # The two long ones gzipped (a grid's train_curves.csv is ~1 MB, 8x less gzipped): what a
+    # GPU call carries, results folders included, is bounded. A plain one left by an older
+    # report is replaced.
+    for name, points in (("curves.csv", curves), ("train_curves.csv", train_curves)):
+        write_csv(os.path.join(out, name + ".gz"), points)
+        if points and os.path.exists(os.path.join(out, name)):
+            os.remove(os.path.join(out, name))
     write_csv(os.path.join(out, "execution.csv"), execution)
     figures = []
     table1_curves = table1_points(programs, "curves")  # ACKTR's programs under its own name

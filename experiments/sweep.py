@@ -65,7 +65,7 @@ an ignored path of the checkout (or /tmp) survives between calls while the machi
 
 ``run_s`` is then the device time of all calls together; ``compile_s`` the last call's.
 Writes into ``--out``: ``<task>_<method>.json`` per program (rows, curves, timings, config),
-then ``runs.csv``, ``curves.csv``, ``execution.csv``, ``summary.json`` and, through
+then ``runs.csv``, ``curves.csv.gz``, ``execution.csv``, ``summary.json`` and, through
 ``experiments.report``, the figures, ``table1.md`` and ``report.md``.
 """
 
@@ -518,7 +518,7 @@ def main(argv: list[str] | None = None) -> None:
         help="score each chunk's parameters by evaluation episodes (default) or by the mean of its updates' "
         "training returns, or keep every update's parameters that score the best training return so far "
         "(update: the paper's model selection by training performance, a model every 2,048 steps); with "
-        "training or update no evaluation episodes run during training (curves.csv then holds the chunks' scores)",
+        "training or update no evaluation episodes run during training (curves.csv.gz then holds the chunks' scores)",
     )
     parser.add_argument(
         "--sampled-episodes",

@@ -35,7 +35,7 @@ def load_columns(paths: list[str]) -> dict[tuple[str, str], tuple[dict, str]]:
     path that has clean runs and fills a column of Table 1."""
     found: dict[tuple[str, str], tuple[dict, str]] = {}
     for path in paths:
-        if not os.path.exists(path):
+        if not os.path.exists(report.stored_path(path)):
             raise SystemExit(f"table1: {path!r} does not exist: give sweep folders or program JSONs")
         programs = report.load(path)[1] if os.path.isdir(path) else [load_program(path)]
         for program in programs:

@@ -298,6 +298,41 @@ def test_report_loads_gzipped_programs_once(tmp_path):
     assert compare.load_program(str(tmp_path / "hopper_bi.json.gz"))["rows"][0]["reward_mean"] == 31.0
 
 
+def test_report_gzips_the_curves_the_same_bytes_each_time_and_a_json_path_reads_its_gzip(tmp_path):
+    """The evaluation and training curves come out as deterministic gzipped CSVs (a redraw
+    from the same programs is byte-equal; a plain ``curves.csv`` of an older report is
+    replaced), and a command naming ``hopper_bi.json`` reads ``hopper_bi.json.gz``."""
+    import csv
+    import gzip
+    import io
+    import subprocess
+
+    from experiments import compare, report
+
+    rows = [_row("hopper", "bi", 0.3, 1.0, 0, 30.0)]
+    _write_program(tmp_path, "hopper", "bi", rows)
+    program = json.loads((tmp_path / "hopper_bi.json").read_text())
+    program["curves"] = [
+        dict(task="hopper", method="bi", eta=0.3, sigma=1.0, seed=0, env_steps=n, eval_reward=n / 10)
+        for n in (100, 200)
+    ]
+    (tmp_path / "hopper_bi.json").write_text(json.dumps(program))
+    (tmp_path / "curves.csv").write_text("stale\n")
+    report.write_all(str(tmp_path))
+    assert not (tmp_path / "curves.csv").exists()
+    first = (tmp_path / "curves.csv.gz").read_bytes()
+    with gzip.open(tmp_path / "curves.csv.gz", "rt", newline="") as f:
+        assert [(r["env_steps"], r["eval_reward"]) for r in csv.DictReader(f)] == [("100", "10.0"), ("200", "20.0")]
+    report.write_all(str(tmp_path))
+    assert (tmp_path / "curves.csv.gz").read_bytes() == first
+    # the same text through the gzip tool reads the same
+    unpacked = subprocess.run(["gzip", "-dc", str(tmp_path / "curves.csv.gz")], capture_output=True, check=True).stdout
+    assert list(csv.DictReader(io.StringIO(unpacked.decode())))[0]["eval_reward"] == "10.0"
+    subprocess.run(["gzip", "-9", "-n", str(tmp_path / "hopper_bi.json")], check=True)
+    assert compare.load_program(str(tmp_path / "hopper_bi.json"))["rows"][0]["reward_mean"] == 30.0
+    assert report.stored_path(str(tmp_path / "absent.json")) == str(tmp_path / "absent.json")
+
+
 def test_report_writes_tables_and_figures_from_program_results(tmp_path):
     from experiments import report
 
