@@ -26,7 +26,7 @@ import os
 import sys
 
 from experiments import report
-from experiments.compare import load_program
+from experiments.compare import pool_programs
 from experiments.sweep import TASKS
 
 VERDICTS = ("holds", "fails", "undecided")
@@ -43,22 +43,12 @@ def paper_claims() -> list[tuple[str, str, str]]:
 def load_programs(paths: list[str]) -> dict[tuple[str, str], tuple[dict, str]]:
     """(task, method) -> (program, where it came from), every program of every path; the
     oracle ``ppo`` is left out (no claim names it)."""
-    found: dict[tuple[str, str], tuple[dict, str]] = {}
-    for path in paths:
-        if not os.path.exists(report.stored_path(path)):
-            raise SystemExit(f"claims: {path!r} does not exist: give sweep folders or program JSONs")
-        programs = report.load(path)[1] if os.path.isdir(path) else [load_program(path)]
-        for program in programs:
-            key = (program["task"], program["method"])
-            if key[1] == "ppo":
-                continue
-            if key in found:
-                raise SystemExit(
-                    f"claims: task={key[0]} method={key[1]} is in both {found[key][1]} and {path}: "
-                    "give each program once (pool one method's seeds with experiments.compare A+B)"
-                )
-            found[key] = (program, path)
-    return found
+
+    def key_of(program: dict) -> tuple[str, str] | None:
+        return None if program["method"] == "ppo" else (program["task"], program["method"])
+
+    hint = "give each program once (pool one method's seeds with experiments.compare A+B)"
+    return pool_programs(paths, "claims", key_of, "method", hint)
 
 
 def task_claims(programs: dict[tuple[str, str], tuple[dict, str]]) -> list[dict]:

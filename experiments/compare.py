@@ -26,6 +26,7 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Callable
 
 import numpy as np
 
@@ -63,6 +64,30 @@ def load_program(path: str, task: str | None = None, method: str | None = None) 
     if "rows" not in program:
         raise SystemExit(f"compare: {path} is not a program's result (no 'rows'): a sweep's <task>_<method>.json")
     return program
+
+
+def pool_programs(
+    paths: list[str], tool: str, key_of: Callable[[dict], tuple[str, str] | None], key_name: str, hint: str
+) -> dict[tuple[str, str], tuple[dict, str]]:
+    """(task, ``key_of``'s second part) -> (program, the path it came from), for every program
+    of every path (a sweep folder or one program's JSON) whose ``key_of`` is not None. A path
+    that does not exist, or a key found twice (nothing says which to keep), stops ``tool``
+    with a message naming ``key_name`` and ``hint``."""
+    found: dict[tuple[str, str], tuple[dict, str]] = {}
+    for path in paths:
+        if not os.path.exists(report.stored_path(path)):
+            raise SystemExit(f"{tool}: {path!r} does not exist: give sweep folders or program JSONs")
+        programs = report.load(path)[1] if os.path.isdir(path) else [load_program(path)]
+        for program in programs:
+            key = key_of(program)
+            if key is None:
+                continue
+            if key in found:
+                raise SystemExit(
+                    f"{tool}: task={key[0]} {key_name}={key[1]} is in both {found[key][1]} and {path}: {hint}"
+                )
+            found[key] = (program, path)
+    return found
 
 
 def compare(samples: dict[str, list[float]], threshold: float | None = None) -> dict:

@@ -27,30 +27,20 @@ import os
 import sys
 
 from experiments import report
-from experiments.compare import load_program
+from experiments.compare import pool_programs
 
 
 def load_columns(paths: list[str]) -> dict[tuple[str, str], tuple[dict, str]]:
     """(task, Table 1 column) -> (program, where it came from), for every program of every
     path that has clean runs and fills a column of Table 1."""
-    found: dict[tuple[str, str], tuple[dict, str]] = {}
-    for path in paths:
-        if not os.path.exists(report.stored_path(path)):
-            raise SystemExit(f"table1: {path!r} does not exist: give sweep folders or program JSONs")
-        programs = report.load(path)[1] if os.path.isdir(path) else [load_program(path)]
-        for program in programs:
-            column = report.table1_method(program)
-            clean = any(r["eta"] == 0 and r["sigma"] == 0 for r in program["rows"])
-            if column not in report.TABLE_METHODS or not clean:
-                continue
-            key = (program["task"], column)
-            if key in found:
-                raise SystemExit(
-                    f"table1: task={key[0]} column={column} is in both {found[key][1]} and {path}: "
-                    "give each once (the wanted program's JSON instead of its folder)"
-                )
-            found[key] = (program, path)
-    return found
+
+    def key_of(program: dict) -> tuple[str, str] | None:
+        column = report.table1_method(program)
+        clean = any(r["eta"] == 0 and r["sigma"] == 0 for r in program["rows"])
+        return (program["task"], column) if column in report.TABLE_METHODS and clean else None
+
+    hint = "give each once (the wanted program's JSON instead of its folder)"
+    return pool_programs(paths, "table1", key_of, "column", hint)
 
 
 def table(columns: dict[tuple[str, str], tuple[dict, str]]) -> list[dict]:
