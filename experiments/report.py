@@ -123,19 +123,18 @@ def write_csv(path: str, rows: list[dict]) -> None:
     # Every key of every row, in first-seen order: programs written by different versions
     # of the sweep (a column added since) share one CSV, their missing cells left empty.
     fields = list(dict.fromkeys(key for row in rows for key in row))
-    if path.endswith(".gz"):
-        text = io.StringIO(newline="")
-        writer = csv.DictWriter(text, fieldnames=fields, restval="")
-        writer.writeheader()
-        writer.writerows(rows)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=fields, restval="")
+    writer.writeheader()
+    writer.writerows(rows)
+    data = text.getvalue().encode("utf-8")
+    with open(path, "wb") as raw:
+        if not path.endswith(".gz"):
+            raw.write(data)
+            return
         # one write of the whole text: the deflate stream depends on how it is fed
-        with open(path, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", filename="", mtime=0) as packed:
-            packed.write(text.getvalue().encode("utf-8"))
-        return
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields, restval="")
-        writer.writeheader()
-        writer.writerows(rows)
+        with gzip.GzipFile(fileobj=raw, mode="wb", filename="", mtime=0) as packed:
+            packed.write(data)
 
 
 def pooled(rows: list[dict], mean_key: str, std_key: str | None) -> tuple[float, float]:

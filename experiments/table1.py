@@ -48,11 +48,11 @@ def table(columns: dict[tuple[str, str], tuple[dict, str]]) -> list[dict]:
     Each program's points go in alone, so that two programs of one method on different tasks
     never share a curve."""
     out = []
-    for (_task, column), (program, path) in sorted(columns.items(), key=lambda kv: _order(kv[0])):
+    for _, (program, path) in sorted(columns.items(), key=lambda kv: _order(kv[0])):
         points = report.table1_points([program], "curves")
         train = report.table1_points([program], "train_curves")
-        # a program without evaluation curves (none recorded) has no Table 1 entry
-        out += [e | {"from": path} for e in report.table1(program["rows"], points, train) if e["method"] == column]
+        # one entry, the column's; none for a program without evaluation curves (none recorded)
+        out += [e | {"from": path} for e in report.table1(program["rows"], points, train)]
     return out
 
 
