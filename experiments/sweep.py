@@ -97,7 +97,7 @@ TASKS = (
     "inverted_pendulum",
 )  # the paper's eight
 FIGURE_METHODS = ("fa", "bmi", "ei", "dr", "adr", "bi")  # Fig. 2's methods, in its order
-TABLE_METHODS = ("bi", "ei", "ppo")  # the methods with a clean run (ACKTR runs as ppo, optimizer=kfac)
+CLEAN_RUN_METHODS = ("bi", "ei", "ppo")  # the methods with a clean run, for Table 1 (ACKTR runs as ppo, optimizer=kfac)
 CLEAN = (0.0, 0.0)  # η, σ of "complete and clean observations"
 # Every this many updates a run's training episode return goes into ``train_curves``: the
 # curve Baselines' logs give (Table 1's steps to the threshold at 16k-step resolution, not
@@ -194,7 +194,7 @@ def settings_for(method: str, etas: list[float], sigmas: list[float], clean: boo
     if method == "ppo":
         return [CLEAN]
     grid = list(itertools.product(etas, sigmas))
-    if clean and method in TABLE_METHODS and CLEAN not in grid:
+    if clean and method in CLEAN_RUN_METHODS and CLEAN not in grid:
         grid.append(CLEAN)
     return grid
 
